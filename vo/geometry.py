@@ -1,0 +1,196 @@
+"""SE(3) and pinhole-camera geometry: the one place these conventions live.
+
+Conventions (used everywhere in the project):
+
+- Poses are 4x4 float64 matrices named ``T_a_b``: they map points from frame ``b`` to frame ``a``
+  (``X_a = T_a_b @ X_b``). A trajectory is a sequence of ``T_world_cam`` (camera to world).
+- Camera frame: KITTI/OpenCV, x right, y down, z forward.
+- Twists are 6-vectors ``xi = (omega, v)``: rotation (axis-angle, radians) first, then
+  translation, as in the paper's DDVO and its official code. ``se3_exp(xi)`` gives the matrix.
+- Pixels: integer coordinates at pixel centres (OpenCV), ``u`` along columns, ``v`` along rows.
+  Intrinsics ``K`` are 3x3 in pixels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_EPS = 1e-12
+
+
+def skew(w: np.ndarray) -> np.ndarray:
+    """Cross-product matrix ``[w]x`` of a 3-vector (``[w]x @ a == w x a``)."""
+    wx, wy, wz = np.asarray(w, dtype=np.float64)
+    return np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+
+
+def so3_exp(omega: np.ndarray) -> np.ndarray:
+    """Rotation matrix of an axis-angle vector (Rodrigues)."""
+    omega = np.asarray(omega, dtype=np.float64)
+    theta = float(np.linalg.norm(omega))
+    W = skew(omega)
+    if theta < 1e-8:
+        return np.eye(3) + W + 0.5 * W @ W
+    return np.eye(3) + np.sin(theta) / theta * W + (1.0 - np.cos(theta)) / theta**2 * W @ W
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix; stable near 0 and pi."""
+    R = np.asarray(R, dtype=np.float64)
+    cos_theta = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    theta = float(np.arccos(cos_theta))
+    vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if theta < 1e-6:
+        return 0.5 * vee
+    if np.pi - theta < 1e-4:
+        # Near pi the antisymmetric part vanishes: take the axis from R + I.
+        B = (R + np.eye(3)) / 2.0
+        axis = np.sqrt(np.clip(np.diag(B), 0.0, None))
+        k = int(np.argmax(axis))
+        axis = B[k] / max(axis[k], _EPS)
+        axis /= np.linalg.norm(axis)
+        if np.dot(axis, vee) < 0:
+            axis = -axis
+        return theta * axis
+    return theta / (2.0 * np.sin(theta)) * vee
+
+
+def _so3_left_jacobian(omega: np.ndarray) -> np.ndarray:
+    theta = float(np.linalg.norm(omega))
+    W = skew(omega)
+    if theta < 1e-8:
+        return np.eye(3) + 0.5 * W + W @ W / 6.0
+    return (
+        np.eye(3)
+        + (1.0 - np.cos(theta)) / theta**2 * W
+        + (theta - np.sin(theta)) / theta**3 * W @ W
+    )
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """4x4 transform of a twist ``xi = (omega, v)`` (exact exponential map of se(3))."""
+    xi = np.asarray(xi, dtype=np.float64).reshape(6)
+    omega, v = xi[:3], xi[3:]
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(omega)
+    T[:3, 3] = _so3_left_jacobian(omega) @ v
+    return T
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """Twist ``(omega, v)`` of a 4x4 transform; inverse of :func:`se3_exp`."""
+    T = np.asarray(T, dtype=np.float64)
+    omega = so3_log(T[:3, :3])
+    v = np.linalg.solve(_so3_left_jacobian(omega), T[:3, 3])
+    return np.concatenate([omega, v])
+
+
+def se3_inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform without a general matrix inverse."""
+    T = np.asarray(T, dtype=np.float64)
+    out = np.eye(4)
+    R_t = T[:3, :3].T
+    out[:3, :3] = R_t
+    out[:3, 3] = -R_t @ T[:3, 3]
+    return out
+
+
+def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """4x4 transform from a 3x3 rotation and a translation."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle of a rotation (or of the rotation part of a 4x4 transform) in degrees."""
+    R = np.asarray(R, dtype=np.float64)[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def orthonormality_error(R: np.ndarray) -> float:
+    """Largest absolute entry of ``R^T R - I``: 0 for an exact rotation."""
+    R = np.asarray(R, dtype=np.float64)[:3, :3]
+    return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
+def orthonormalize(R: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (SVD projection, determinant +1)."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64)[:3, :3])
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """3x3 pinhole intrinsics in pixels."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Intrinsics of an image resized by factors ``sx`` (width) and ``sy`` (height).
+
+    Convention: pixel centres sit at integer coordinates and a resize maps pixel edges to pixel
+    edges (what ``cv2.resize`` does), so ``u' = (u + 0.5) * sx - 0.5``. The principal point
+    therefore moves by half a pixel more than a plain ``cx * sx``.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    out = K.copy()
+    out[0, 0] = K[0, 0] * sx
+    out[1, 1] = K[1, 1] * sy
+    out[0, 1] = K[0, 1] * sx
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def resize_intrinsics(K: np.ndarray, old_wh: tuple[int, int], new_wh: tuple[int, int]) -> np.ndarray:
+    """Intrinsics after resizing an image from ``old_wh`` to ``new_wh`` (width, height)."""
+    return scale_intrinsics(K, new_wh[0] / old_wh[0], new_wh[1] / old_wh[1])
+
+
+def flip_intrinsics_horizontal(K: np.ndarray, width: int) -> np.ndarray:
+    """Intrinsics of a horizontally mirrored image of the given width (``cx' = W - 1 - cx``)."""
+    out = np.asarray(K, dtype=np.float64).copy()
+    out[0, 2] = width - 1 - out[0, 2]
+    return out
+
+
+def pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Float32 pixel coordinates ``(u, v)`` of every pixel centre, each of shape (H, W)."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    return u, v
+
+
+def unproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """3D points (H, W, 3) in the camera frame of a depth map in metres (z-depth, not range)."""
+    H, W = depth.shape
+    u, v = pixel_grid(H, W)
+    z = depth.astype(np.float64)
+    x = (u - K[0, 2]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], axis=-1)
+
+
+def project(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (..., 2) and depth (...) of camera-frame points (..., 3).
+
+    Points at or behind the camera get ``nan`` coordinates.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    z = points[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_z = np.where(z > _EPS, 1.0 / z, np.nan)
+    u = K[0, 0] * points[..., 0] * inv_z + K[0, 2]
+    v = K[1, 1] * points[..., 1] * inv_z + K[1, 2]
+    return np.stack([u, v], axis=-1), z
+
+
+def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to points of shape (..., 3)."""
+    return points_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def relative_pose(T_world_a: np.ndarray, T_world_b: np.ndarray) -> np.ndarray:
+    """``T_a_b``: the pose of camera ``b`` seen from camera ``a``."""
+    return se3_inverse(T_world_a) @ T_world_b

@@ -35,24 +35,24 @@ def so3_exp(omega: np.ndarray) -> np.ndarray:
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
-    """Axis-angle vector of a rotation matrix; stable near 0 and pi."""
+    """Axis-angle vector of a rotation matrix; stable near 0 and pi (angle from atan2)."""
     R = np.asarray(R, dtype=np.float64)
-    cos_theta = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    theta = float(np.arccos(cos_theta))
     vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    sin_theta = 0.5 * float(np.linalg.norm(vee))
+    cos_theta = 0.5 * (float(np.trace(R)) - 1.0)
+    theta = float(np.arctan2(sin_theta, cos_theta))
     if theta < 1e-6:
         return 0.5 * vee
-    if np.pi - theta < 1e-4:
-        # Near pi the antisymmetric part vanishes: take the axis from R + I.
-        B = (R + np.eye(3)) / 2.0
-        axis = np.sqrt(np.clip(np.diag(B), 0.0, None))
-        k = int(np.argmax(axis))
-        axis = B[k] / max(axis[k], _EPS)
+    if np.pi - theta < 1e-3:
+        # Near pi the antisymmetric part vanishes: take the axis from the symmetric part R + I.
+        B = ((R + R.T) / 2.0 - cos_theta * np.eye(3)) / (1.0 - cos_theta)  # = axis axis^T
+        k = int(np.argmax(np.diag(B)))
+        axis = B[k] / np.sqrt(max(B[k, k], _EPS))
         axis /= np.linalg.norm(axis)
         if np.dot(axis, vee) < 0:
             axis = -axis
         return theta * axis
-    return theta / (2.0 * np.sin(theta)) * vee
+    return theta / (2.0 * sin_theta) * vee
 
 
 def _so3_left_jacobian(omega: np.ndarray) -> np.ndarray:

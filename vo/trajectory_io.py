@@ -3,7 +3,7 @@
 All poses are camera-to-world (``T_world_cam``) 4x4 float64 matrices in the KITTI camera frame.
 Readers accept what common tools write (trailing spaces, blank lines, ``#`` comments) and raise
 :class:`~vo.errors.TrajectoryFileError` naming the file and line for anything else. Writers are
-exact to about 1e-12 relative (15 significant digits) and write atomically.
+exact (shortest round-trip float text) and write atomically.
 """
 
 from __future__ import annotations
@@ -74,16 +74,25 @@ def _parse_floats(path: Path, number: int, fields: list[str]) -> np.ndarray:
     return values
 
 
-def _checked_rotation(path: Path, number: int, R: np.ndarray) -> np.ndarray:
+def _checked_rotation(path: Path, number: int, R: np.ndarray, fixed: list[float]) -> np.ndarray:
+    """R itself, or its nearest rotation when it is off by printed precision (noted in ``fixed``)."""
     err = orthonormality_error(R)
     if err > ORTHONORMAL_REJECT or np.linalg.det(R) <= 0:
         raise TrajectoryFileError(
             f"{path}:{number}: rotation is not orthonormal (|R^T R - I| = {err:.3g}); is this a pose file?"
         )
     if err > ORTHONORMAL_WARN:
-        log.warning("%s:%d: rotation off orthonormal by %.2g, re-orthonormalised", path, number, err)
+        fixed.append(err)
         return orthonormalize(R)
     return R
+
+
+def _warn_fixed(path: Path, fixed: list[float]) -> None:
+    if fixed:
+        log.warning(
+            "%s: %d rotations off orthonormal by up to %.2g (printed precision), re-orthonormalised",
+            path, len(fixed), max(fixed),
+        )
 
 
 def read_kitti(path: str | os.PathLike, *, timestamps: np.ndarray | None = None) -> Trajectory:
@@ -94,6 +103,7 @@ def read_kitti(path: str | os.PathLike, *, timestamps: np.ndarray | None = None)
     """
     path = Path(path)
     poses, ids = [], []
+    fixed: list[float] = []
     width = None
     for number, fields in _rows(path):
         if len(fields) not in (12, 13):
@@ -114,10 +124,11 @@ def read_kitti(path: str | os.PathLike, *, timestamps: np.ndarray | None = None)
             ids.append(len(poses))
         T = np.eye(4)
         T[:3, :4] = values.reshape(3, 4)
-        T[:3, :3] = _checked_rotation(path, number, T[:3, :3])
+        T[:3, :3] = _checked_rotation(path, number, T[:3, :3], fixed)
         poses.append(T)
     if not poses:
         raise TrajectoryFileError(f"{path}: no poses in the file")
+    _warn_fixed(path, fixed)
     frame_ids = np.array(ids, dtype=np.int64)
     if np.any(np.diff(frame_ids) <= 0):
         raise TrajectoryFileError(f"{path}: frame indices must increase")
@@ -180,7 +191,8 @@ def read_trajectory(path: str | os.PathLike, fmt: str = "auto") -> Trajectory:
 
 
 def _fmt(x: float) -> str:
-    return format(float(x), ".15g")
+    """Shortest text that reads back to exactly the same float."""
+    return repr(float(x))
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

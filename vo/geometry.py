@@ -13,6 +13,7 @@ Conventions (used everywhere in the project):
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 _EPS = 1e-12
@@ -194,3 +195,72 @@ def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
 def relative_pose(T_world_a: np.ndarray, T_world_b: np.ndarray) -> np.ndarray:
     """``T_a_b``: the pose of camera ``b`` seen from camera ``a``."""
     return se3_inverse(T_world_a) @ T_world_b
+
+
+def downsample_image(image: np.ndarray) -> np.ndarray:
+    """Half-size float32 image by 2x2 box averaging (an odd last row/column is dropped).
+
+    The result's pixel ``(i, j)`` is centred at ``(2i + 0.5, 2j + 0.5)`` of the input, which is
+    the pixel-centre convention of :func:`scale_intrinsics` with factor 0.5.
+    """
+    h, w = image.shape[0] // 2, image.shape[1] // 2
+    img = np.asarray(image, dtype=np.float32)[: 2 * h, : 2 * w]
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def downsample_depth(depth: np.ndarray) -> np.ndarray:
+    """Half-size z-depth: the mean inverse depth of the valid pixels of each 2x2 block.
+
+    Invalid input depth (0 or non-finite) is ignored; a block without valid pixels gives 0.
+    Geometry as :func:`downsample_image`.
+    """
+    h, w = depth.shape[0] // 2, depth.shape[1] // 2
+    d = np.asarray(depth, dtype=np.float32)[: 2 * h, : 2 * w].reshape(h, 2, w, 2)
+    valid = np.isfinite(d) & (d > 0)
+    inv = np.where(valid, 1.0 / np.where(valid, d, 1.0), 0.0)
+    count = valid.sum(axis=(1, 3))
+    inv_mean = inv.sum(axis=(1, 3)) / np.maximum(count, 1)
+    return np.where(count > 0, 1.0 / np.where(count > 0, inv_mean, 1.0), 0.0).astype(np.float32)
+
+
+def pyramid_intrinsics(K: np.ndarray, level: int) -> np.ndarray:
+    """Intrinsics of pyramid level ``level`` (level 0 = full size, each level halves the size)."""
+    out = np.asarray(K, dtype=np.float64)
+    for _ in range(level):
+        out = scale_intrinsics(out, 0.5, 0.5)
+    return out
+
+
+def image_pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
+    """``levels`` float32 images, finest first, each half the size of the previous one."""
+    out = [np.asarray(image, dtype=np.float32)]
+    for _ in range(levels - 1):
+        out.append(downsample_image(out[-1]))
+    return out
+
+
+def depth_pyramid(depth: np.ndarray, levels: int) -> list[np.ndarray]:
+    """``levels`` float32 z-depth maps (0 = invalid), finest first; see :func:`downsample_depth`."""
+    d0 = np.asarray(depth, dtype=np.float32)
+    out = [np.where(np.isfinite(d0) & (d0 > 0), d0, 0.0).astype(np.float32)]
+    for _ in range(levels - 1):
+        out.append(downsample_depth(out[-1]))
+    return out
+
+
+def orthonormalize_poses(T: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) poses with each rotation replaced by its nearest rotation (batched SVD)."""
+    T = np.array(T, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(T[:, :3, :3])
+    D = np.ones((len(T), 3))
+    D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+    T[:, :3, :3] = (U * D[:, None, :]) @ Vt
+    return T
+
+
+def strided_intrinsics(K: np.ndarray, stride: int) -> np.ndarray:
+    """Intrinsics of ``image[::stride, ::stride]`` (its pixel ``i`` is pixel ``i * stride``)."""
+    out = np.asarray(K, dtype=np.float64).copy()
+    out[:2] /= stride
+    out[2, 2] = 1.0
+    return out

@@ -176,7 +176,8 @@ def detect_format(path: str | os.PathLike) -> str:
             return "kitti"
         if len(fields) == 8:
             return "tum"
-        raise TrajectoryFileError(f"{path}:{number}: {len(fields)} values: neither KITTI (12) nor TUM (8)")
+        hint = " (a TUM row without its timestamp?)" if len(fields) == 7 else ""
+        raise TrajectoryFileError(f"{path}:{number}: {len(fields)} values: neither KITTI (12) nor TUM (8){hint}")
     raise TrajectoryFileError(f"{path}: no poses in the file")
 
 
@@ -203,6 +204,9 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file normal permissions
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -228,3 +232,10 @@ def write_tum(path: str | os.PathLike, T_world_cam: np.ndarray, timestamps: np.n
         for t, T, q in zip(timestamps, T_world_cam, quats, strict=True)
     ]
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def has_frame_index(path: str | os.PathLike) -> bool:
+    """True when a KITTI file's rows carry a leading frame index (13 values instead of 12)."""
+    for _, fields in _rows(Path(path)):
+        return len(fields) == 13
+    raise TrajectoryFileError(f"{path}: no poses in the file")

@@ -1,0 +1,166 @@
+"""DVO (vo/dvo.py): known motions on rendered pairs, the real TUM pairs, degenerate input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import shared_path
+from dvo_scene import K_416, PlaneWorld, load_tum_pair, open3d_odometry, pose_errors
+
+from vo.dvo import DvoConfig, DvoReference, estimate_relative_pose
+from vo.geometry import depth_pyramid, image_pyramid, pyramid_intrinsics, se3_exp, se3_inverse
+
+
+@pytest.fixture(scope="module")
+def world() -> PlaneWorld:
+    return PlaneWorld(seed=0)
+
+
+@pytest.fixture(scope="module")
+def reference_view(world: PlaneWorld) -> tuple[np.ndarray, np.ndarray]:
+    return world.render(np.eye(4))
+
+
+def _check_result_is_finite(result) -> None:
+    assert np.all(np.isfinite(result.T_cur_ref))
+    assert np.all(np.isfinite(result.information))
+    assert np.isfinite(result.in_view_fraction)
+    assert not np.isnan(result.photometric_error)
+
+
+def test_recovers_known_motion(world, reference_view):
+    """0.8 m forward, 1 deg yaw plus small pitch/roll/side motion, ground-truth depth."""
+    T_world_cur = se3_exp([0.003, np.radians(1.0), 0.002, 0.1, -0.03, 0.8])
+    cur, _ = world.render(T_world_cur)
+    gt = se3_inverse(T_world_cur)  # T_cur_ref with the reference at the origin
+    result = estimate_relative_pose(*reference_view, cur, K_416)
+    t_err, r_err = pose_errors(result.T_cur_ref, gt)
+    motion = np.linalg.norm(gt[:3, 3])
+    assert result.success
+    assert t_err < 0.01 * motion
+    assert r_err < 0.05
+    assert result.in_view_fraction > 0.7
+    info = result.information
+    assert np.allclose(info, info.T) and np.linalg.eigvalsh(info)[0] > 0
+
+
+def test_coarse_to_fine_recovers_what_one_level_cannot(world, reference_view):
+    """2 m forward and 3 deg yaw: out of reach of the finest level alone."""
+    T_world_cur = se3_exp([0.0, np.radians(3.0), 0.0, 0.2, 0.0, 2.0])
+    cur, _ = world.render(T_world_cur)
+    gt = se3_inverse(T_world_cur)
+    motion = np.linalg.norm(gt[:3, 3])
+    single = estimate_relative_pose(*reference_view, cur, K_416, DvoConfig(levels=1))
+    pyramid = estimate_relative_pose(*reference_view, cur, K_416, DvoConfig(levels=5))
+    t_single, r_single = pose_errors(single.T_cur_ref, gt)
+    assert not single.success or t_single > 0.1 * motion or r_single > 1.0
+    t_err, r_err = pose_errors(pyramid.T_cur_ref, gt)
+    assert pyramid.success
+    assert t_err < 0.01 * motion and r_err < 0.05
+
+
+def test_initial_pose_is_used(world, reference_view):
+    """Started at the truth, DVO stays there (and takes few iterations)."""
+    T_world_cur = se3_exp([0.0, np.radians(2.0), 0.0, 0.0, 0.0, 1.5])
+    cur, _ = world.render(T_world_cur)
+    gt = se3_inverse(T_world_cur)
+    ref = DvoReference(*reference_view, K_416)
+    from_gt = ref.track(cur, gt)
+    from_identity = ref.track(cur)
+    assert from_gt.success and from_identity.success
+    assert pose_errors(from_gt.T_cur_ref, gt)[0] < 0.01 * 1.5
+    assert from_gt.iterations < from_identity.iterations
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("case", ["case_1", "case_2"])
+def test_tum_pairs_with_real_depth(case):
+    """Real fr1/xyz pairs, real Kinect depth of the reference, full 640x480, default settings.
+
+    Bound: translation error < 8 mm and rotation error < 0.35 deg, and at least 3x smaller
+    than the motion itself (case_1 moves 21.6 mm / 1.38 deg, case_2 52.1 mm / 2.66 deg).
+    Measured: case_1 5.9 mm / 0.22 deg, case_2 4.8 mm / 0.14 deg. Open3D's
+    ``compute_rgbd_odometry`` (hybrid photometric + depth term, depth_max 4 m, its default
+    20/10/5 iterations) gets 5.5 mm / 0.19 deg on case_1, using the current frame's depth too;
+    it cannot run on case_2, which has no current depth. We assert DVO stays within 1.5x of
+    Open3D's errors (+1 mm, +0.05 deg) on case_1. The images are not undistorted: see
+    ``load_tum_pair`` (undistorting raises both methods' errors, e.g. DVO to 8.0 mm / 0.35 deg).
+    """
+    pair = load_tum_pair(shared_path("tum_fr1xyz", case))
+    result = estimate_relative_pose(pair.ref_gray, pair.ref_depth, pair.cur_gray, pair.K)
+    t_err, r_err = pose_errors(result.T_cur_ref, pair.T_cur_ref)
+    t_motion, r_motion = pose_errors(np.eye(4), pair.T_cur_ref)
+    assert result.success
+    assert t_err < 0.008 and r_err < 0.35
+    assert t_err < t_motion / 3 and r_err < r_motion / 3
+    if pair.cur_depth is not None:
+        ok, T_o3d = open3d_odometry(pair.ref_rgb, pair.ref_depth, pair.cur_rgb, pair.cur_depth, pair.K, 4.0)
+        t_o3d, r_o3d = pose_errors(T_o3d, pair.T_cur_ref)
+        assert ok
+        assert t_err < 1.5 * t_o3d + 0.001 and r_err < 1.5 * r_o3d + 0.05
+
+
+def _assert_failed_at(result, T_init: np.ndarray) -> None:
+    _check_result_is_finite(result)
+    assert not result.success
+    np.testing.assert_array_equal(result.T_cur_ref, T_init)
+    np.testing.assert_array_equal(result.information, np.zeros((6, 6)))
+
+
+def test_flat_image_fails_cleanly():
+    flat = np.full((128, 416), 100, np.uint8)
+    depth = np.full((128, 416), 10.0, np.float32)
+    _assert_failed_at(estimate_relative_pose(flat, depth, flat, K_416), np.eye(4))
+
+
+def test_no_depth_fails_cleanly(reference_view):
+    image, _ = reference_view
+    for depth in (np.zeros_like(image), np.full_like(image, np.nan), np.full_like(image, -1.0)):
+        _assert_failed_at(estimate_relative_pose(image, depth, image, K_416), np.eye(4))
+
+
+def test_everything_out_of_view_fails_cleanly(reference_view):
+    image, depth = reference_view
+    T_init = se3_exp([0.0, 0.0, 0.0, 500.0, 0.0, 0.0])
+    _assert_failed_at(estimate_relative_pose(image, depth, image, K_416, T_init=T_init), T_init)
+    behind = se3_exp([0.0, np.pi, 0.0, 0.0, 0.0, 0.0])
+    _assert_failed_at(estimate_relative_pose(image, depth, image, K_416, T_init=behind), behind)
+
+
+def test_non_finite_pixels_are_ignored(world, reference_view):
+    """NaN depth in part of the reference and NaN pixels in the current image: still a good pose."""
+    image, depth = reference_view
+    depth = depth.copy()
+    depth[:, :100] = np.nan
+    T_world_cur = se3_exp([0.0, np.radians(1.0), 0.0, 0.0, 0.0, 0.8])
+    cur, _ = world.render(T_world_cur)
+    cur[60:64, 200:210] = np.nan
+    result = estimate_relative_pose(image, depth, cur, K_416)
+    _check_result_is_finite(result)
+    assert result.success
+    assert pose_errors(result.T_cur_ref, se3_inverse(T_world_cur))[0] < 0.01 * 0.8
+
+
+def test_shape_errors_are_reported(reference_view):
+    image, depth = reference_view
+    with pytest.raises(ValueError, match="greyscale"):
+        DvoReference(np.dstack([image] * 3), depth, K_416)
+    with pytest.raises(ValueError, match="shape"):
+        DvoReference(image, depth[:, :-1], K_416)
+    with pytest.raises(ValueError, match="current image"):
+        DvoReference(image, depth, K_416).track(image[:-2])
+
+
+def test_pyramid_levels_are_consistent(reference_view):
+    """A point seen at full size lands at the matching pixel of every level (pixel-centre rule)."""
+    _, depth = reference_view
+    images = image_pyramid(np.arange(128 * 416, dtype=np.float32).reshape(128, 416), 5)
+    depths = depth_pyramid(depth, 5)
+    assert [im.shape for im in images] == [(128 >> i, 416 >> i) for i in range(5)]
+    assert [d.shape for d in depths] == [im.shape for im in images]
+    K2 = pyramid_intrinsics(K_416, 2)
+    # The 4x4 block mean of a linear ramp equals the ramp at the block centre.
+    u, v = 13, 7
+    centre_u = (u - K2[0, 2]) / K2[0, 0] * K_416[0, 0] + K_416[0, 2]
+    centre_v = (v - K2[1, 2]) / K2[1, 1] * K_416[1, 1] + K_416[1, 2]
+    assert images[2][v, u] == pytest.approx(centre_v * 416 + centre_u, abs=1e-2)

@@ -1,0 +1,141 @@
+"""Tracking (vo/tracking.py, vo/scale.py) on short rendered sequences with known depth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from dvo_scene import K_416, PlaneWorld, ate_rmse, forward_trajectory
+
+from vo.geometry import se3_inverse
+from vo.scale import align_depth_scale, ground_plane_height
+from vo.tracking import Tracker, TrackingConfig
+
+FRAMES = 16
+
+
+@pytest.fixture(scope="module")
+def world() -> PlaneWorld:
+    return PlaneWorld(seed=3)
+
+
+@pytest.fixture(scope="module")
+def sequence(world: PlaneWorld) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    gt = forward_trajectory(FRAMES, seed=3)
+    return gt, [world.render(T, supersample=1) for T in gt]
+
+
+def _run(frames, config=None, depth_scales=None, replace=None):
+    tracker = Tracker(K_416, config or TrackingConfig())
+    out = []
+    for i, (image, depth) in enumerate(frames):
+        if replace is not None and i in replace:
+            image = replace[i]
+        s = 1.0 if depth_scales is None else depth_scales[i]
+        out.append(tracker.track(i, 0.1 * i, image, depth * s))
+    poses = tracker.finish()
+    return tracker, out, np.stack([poses[i] for i in range(len(frames))])
+
+
+def _path_length(gt: np.ndarray) -> float:
+    return float(np.sum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)))
+
+
+def test_trajectory_matches_truth(sequence):
+    gt, frames = sequence
+    _, out, est = _run(frames)
+    assert all(f.dvo_ok for f in out)
+    assert 2 <= sum(f.is_keyframe for f in out) < FRAMES
+    assert out[0].is_keyframe and np.array_equal(est[0], np.eye(4))
+    ate, _ = ate_rmse(est, gt, with_scale=False)
+    assert ate < 0.002 * _path_length(gt)
+    # Metric depth in, metric poses out: keyframe scales stay 1.
+    assert all(abs(f.scale - 1.0) < 0.01 for f in out if f.is_keyframe)
+    assert all(f.scale is None for f in out if not f.is_keyframe)
+
+
+def test_failed_frame_is_flagged_and_tracking_recovers(sequence):
+    """Frame 7 is blank (a dropped frame): motion model for it, then back on track."""
+    gt, frames = sequence
+    blank = np.full_like(frames[7][0], 90.0)
+    _, out, est = _run(frames, replace={7: blank})
+    assert [i for i, f in enumerate(out) if not f.dvo_ok] == [7]
+    assert not out[7].is_keyframe
+    ate, _ = ate_rmse(est, gt, with_scale=False)
+    assert ate < 0.005 * _path_length(gt)
+    # The frames after the failure are tracked as well as before it.
+    err_after = np.linalg.norm(est[8:, :3, 3] - gt[8:, :3, 3], axis=1).max()
+    assert err_after < 0.005 * _path_length(gt)
+
+
+def test_tracking_lost_restarts_from_motion_model(sequence):
+    """Two blank frames in a row: the second becomes a keyframe at its predicted pose."""
+    _, frames = sequence
+    blank = np.full_like(frames[0][0], 90.0)
+    _, out, est = _run(frames, config=TrackingConfig(lost_after=2), replace={5: blank, 6: blank})
+    assert not out[5].dvo_ok and not out[6].dvo_ok and out[6].is_keyframe
+    assert np.all(np.isfinite(est))
+
+
+def test_random_depth_scale_per_frame_gives_one_trajectory_scale(sequence):
+    """Each frame's depth comes with its own random scale (as a monocular network's would)."""
+    gt, frames = sequence
+    rng = np.random.default_rng(7)
+    scales = rng.uniform(0.25, 4.0, FRAMES)
+    _, out, est = _run(frames, depth_scales=scales)
+    assert all(f.dvo_ok for f in out)
+    ate_sim3, fitted = ate_rmse(est, gt, with_scale=True)
+    assert ate_sim3 < 0.002 * _path_length(gt)
+    # The trajectory is in the units of the first frame's depth: gt = est / scales[0].
+    assert fitted == pytest.approx(1.0 / scales[0], rel=0.01)
+    # Each keyframe's reported factor undoes its random scale, relative to the first.
+    for i, f in enumerate(out):
+        if f.is_keyframe:
+            assert f.scale * scales[i] == pytest.approx(scales[0], rel=0.01)
+    ate_se3, _ = ate_rmse(est, gt, with_scale=False)
+    assert ate_se3 > 10 * ate_sim3  # without the scale the trajectory is far off: the check bites
+
+
+def test_camera_height_gives_metric_scale(sequence):
+    gt, frames = sequence
+    unit = 3.7  # depth arrives in units of 1/3.7 m
+    config = TrackingConfig(camera_height=1.65)
+    _, out, est = _run(frames, config=config, depth_scales=np.full(FRAMES, 1.0 / unit))
+    assert out[0].scale == pytest.approx(unit, rel=0.01)
+    assert all(f.scale == pytest.approx(unit, rel=0.02) for f in out if f.is_keyframe)
+    ate, _ = ate_rmse(est, gt, with_scale=False)
+    assert ate < 0.005 * _path_length(gt)
+
+
+def test_keyframe_points_lie_on_the_world(sequence, world):
+    gt, frames = sequence
+    tracker, out, est = _run(frames, config=TrackingConfig(map_stride=8))
+    points, colours = tracker.keyframe_points()
+    n_kf = sum(f.is_keyframe for f in out)
+    assert points.dtype == np.float32 and colours.dtype == np.uint8
+    assert points.shape == colours.shape and len(points) > 200 * n_kf
+    # Distance of every map point to the nearest plane of the world (in the first camera's frame).
+    dist = np.min([np.abs(points @ n - c) for n, c in world.planes], axis=0)
+    assert np.percentile(dist, 95) < 0.05
+    last_points, _ = tracker.keyframe_points(last=1)
+    assert 0 < len(last_points) < len(points)
+
+
+def test_align_depth_scale_recovers_factor(world):
+    T0, T1 = np.eye(4), forward_trajectory(2, seed=5)[1]
+    _, d0 = world.render(T0, supersample=1)
+    _, d1 = world.render(T1, supersample=1)
+    s = align_depth_scale(d0, se3_inverse(T1) @ T0, d1 / 2.5, K_416)
+    assert s == pytest.approx(2.5, rel=0.005)
+    assert align_depth_scale(d0, se3_inverse(T1) @ T0, np.zeros_like(d1), K_416) is None
+
+
+def test_ground_plane_height(world):
+    _, depth = world.render(np.eye(4), supersample=1)
+    plane = ground_plane_height(depth * 0.1, K_416)
+    assert plane is not None
+    assert plane.height == pytest.approx(0.165, rel=0.01)
+    assert plane.normal[1] > 0.99
+    # A view with no ground (the lower half masked out) gives None, not a wall.
+    no_ground = depth.copy()
+    no_ground[64:] = 0
+    assert ground_plane_height(no_ground, K_416) is None

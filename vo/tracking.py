@@ -1,0 +1,315 @@
+"""Keyframe-based DVO tracking: motion model, keyframes, depth-scale consistency, failure flags.
+
+Every frame is tracked against the current keyframe (DVO initialised from a constant-velocity
+guess), and optionally against the keyframes before it (extra graph measurements). A frame
+becomes the new keyframe when too little of the keyframe stays in view or it moved too far
+(translation relative to the keyframe's median depth, or rotation). Its depth is then rescaled
+to the previous keyframe's geometry (:func:`vo.scale.align_depth_scale`), or to metres with the
+ground plane when a camera height is given, so the trajectory has one scale. When DVO fails the
+frame keeps the motion-model pose and is flagged; after ``lost_after`` failures in a row the
+current frame is made a keyframe at that pose so that tracking can restart.
+
+Only the depth of frames that become keyframes is used. Poses are ``T_world_cam`` with the
+first frame at the identity; :attr:`TrackedFrame.T_world_cam` is the raw (unsmoothed) estimate.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vo.dvo import DvoConfig, DvoReference, DvoResult
+from vo.geometry import orthonormalize, rotation_angle_deg, se3_inverse, strided_intrinsics, unproject
+from vo.graph import PoseGraph
+from vo.scale import align_depth_scale, ground_plane_height
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Settings of :class:`Tracker`.
+
+    Attributes:
+        dvo: solver settings.
+        keyframe_min_in_view: new keyframe when the in-view fraction against the keyframe drops
+            below this.
+        keyframe_translation: new keyframe when the translation from the keyframe exceeds this
+            fraction of the keyframe's median depth.
+        keyframe_rotation_deg: new keyframe when the rotation from the keyframe exceeds this.
+        extra_keyframes: how many older keyframes each frame is also tracked against; each
+            success is one more graph measurement (redundancy for smoothing). Costs one DVO
+            solve per frame and older keyframe.
+        lost_after: consecutive DVO failures after which the current frame becomes a keyframe at
+            its motion-model pose.
+        motion_information: information (per twist component, isotropic, before the graph's
+            ``information_scale``) of the motion-model measurement that links a failed frame to
+            the previous one in the graph: weak, it only keeps the graph determined.
+        camera_height: camera height above the ground in metres; when set, every keyframe's
+            depth is scaled to metres with the ground plane (falling back to keyframe alignment
+            where no plane is found).
+        scale_min_pixels: fewest co-visible pixels for a keyframe scale alignment; with fewer the
+            previous keyframe's factor is reused.
+        map_stride: pixel subsampling of the keyframe points kept for the map / viewer.
+    """
+
+    dvo: DvoConfig = field(default_factory=DvoConfig)
+    keyframe_min_in_view: float = 0.7
+    keyframe_translation: float = 0.1
+    keyframe_rotation_deg: float = 5.0
+    extra_keyframes: int = 1
+    lost_after: int = 2
+    motion_information: float = 1.0
+    camera_height: float | None = None
+    scale_min_pixels: int = 100
+    map_stride: int = 8
+
+
+@dataclass(frozen=True)
+class TrackedFrame:
+    """Per-frame tracking result.
+
+    Attributes:
+        index, timestamp: as given to :meth:`Tracker.track`.
+        T_world_cam: raw tracked pose (4x4, first frame = identity).
+        is_keyframe: the frame became a keyframe.
+        keyframe_index: frame index of the keyframe it was tracked against (itself for the first).
+        dvo_ok: DVO against the keyframe succeeded (False: the pose is the motion-model guess).
+        scale: for keyframes, the factor applied to the frame's input depth (trajectory units
+            per input unit; metres per unit with ``camera_height``); None for other frames.
+        in_view_fraction, photometric_error: of the DVO solve against the keyframe.
+    """
+
+    index: int
+    timestamp: float
+    T_world_cam: np.ndarray
+    is_keyframe: bool
+    keyframe_index: int
+    dvo_ok: bool
+    scale: float | None
+    in_view_fraction: float
+    photometric_error: float
+
+
+@dataclass
+class _Keyframe:
+    index: int
+    T_world_cam: np.ndarray
+    depth: np.ndarray  # scaled to trajectory units
+    median_depth: float
+    reference: DvoReference
+
+
+class Tracker:
+    """Feed frames in order with :meth:`track`; :meth:`finish` gives the final trajectory.
+
+    Args:
+        K: 3x3 intrinsics of the images passed to :meth:`track`.
+        config: tracking settings.
+        graph: pose graph fed with every measurement (None: no smoothing).
+    """
+
+    def __init__(self, K: np.ndarray, config: TrackingConfig = TrackingConfig(), graph: PoseGraph | None = None):
+        self.K = np.asarray(K, dtype=np.float64)
+        self.config = config
+        self.graph = graph
+        self._keyframes: deque[_Keyframe] = deque(maxlen=1 + max(0, config.extra_keyframes))
+        self._map: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._poses: dict[int, np.ndarray] = {}
+        self._prev: list[tuple[int, np.ndarray]] = []  # last two (index, T_world_cam)
+        self._failures = 0
+        self._last_scale = 1.0
+
+    @property
+    def poses(self) -> dict[int, np.ndarray]:
+        """Raw tracked ``T_world_cam`` of every frame so far."""
+        return dict(self._poses)
+
+    def track(
+        self,
+        index: int,
+        timestamp: float,
+        gray: np.ndarray,
+        depth: np.ndarray,
+        *,
+        colour: np.ndarray | None = None,
+    ) -> TrackedFrame:
+        """Track one frame.
+
+        Args:
+            index: frame index (increasing).
+            timestamp: seconds.
+            gray: (H, W) uint8 or float32 image 0..255.
+            depth: (H, W) depth of this frame, metres or relative units, 0 / non-finite =
+                invalid; only used if the frame becomes a keyframe.
+            colour: optional (H, W, 3) uint8 RGB for the map points (else grey).
+        """
+        if not self._keyframes:
+            return self._first_frame(index, timestamp, gray, depth, colour)
+        kf = self._keyframes[-1]
+        T_pred = self._predict()
+        result = kf.reference.track(gray, se3_inverse(T_pred) @ kf.T_world_cam)
+        ok = result.success
+        T_world_cur = kf.T_world_cam @ se3_inverse(result.T_cur_ref) if ok else T_pred
+        self._add_to_graph(index, T_world_cur, kf, result)
+        if ok:
+            self._failures = 0
+            self._track_extra(index, gray, T_world_cur)
+        else:
+            self._failures += 1
+            logger.info("frame %d: DVO failed against keyframe %d, using the motion model", index, kf.index)
+        if self.graph is not None:
+            self.graph.update()
+        new_kf = (ok and self._needs_keyframe(kf, result)) or self._failures >= self.config.lost_after
+        scale = None
+        if new_kf:
+            scale = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf)
+            self._failures = 0
+        self._record(index, T_world_cur)
+        return TrackedFrame(
+            index=index, timestamp=float(timestamp), T_world_cam=T_world_cur, is_keyframe=new_kf,
+            keyframe_index=kf.index, dvo_ok=ok, scale=scale,
+            in_view_fraction=result.in_view_fraction, photometric_error=result.photometric_error,
+        )
+
+    def finish(self) -> dict[int, np.ndarray]:
+        """Final ``T_world_cam`` per frame: batch-optimised by the graph, or the raw poses."""
+        if self.graph is None:
+            return self.poses
+        return self.graph.optimize()
+
+    def keyframe_points(
+        self, poses: dict[int, np.ndarray] | None = None, *, last: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Points of the keyframes in world coordinates and their colours.
+
+        Args:
+            poses: ``T_world_cam`` per frame index to place the keyframes with (e.g. the result
+                of :meth:`finish`); the raw poses by default.
+            last: only the ``last`` most recent keyframes (all by default).
+
+        Returns:
+            ((N, 3) float32 world points, (N, 3) uint8 RGB colours).
+        """
+        poses = self._poses if poses is None else poses
+        items = list(self._map.items())
+        if last is not None:
+            items = items[-last:]
+        pts, cols = [], []
+        for i, (p, c) in items:
+            T = poses.get(i, self._poses[i])
+            pts.append((p @ T[:3, :3].T.astype(np.float32)) + T[:3, 3].astype(np.float32))
+            cols.append(c)
+        if not pts:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+        return np.concatenate(pts), np.concatenate(cols)
+
+    def _first_frame(self, index: int, timestamp: float, gray: np.ndarray, depth: np.ndarray,
+                     colour: np.ndarray | None) -> TrackedFrame:
+        T = np.eye(4)
+        if self.graph is not None:
+            self.graph.add_pose(index, T)
+            self.graph.update()
+        scale = self._metric_scale(depth)
+        if scale is None:
+            scale = 1.0
+        self._push_keyframe(index, gray, depth, colour, T, scale)
+        self._record(index, T)
+        return TrackedFrame(
+            index=index, timestamp=float(timestamp), T_world_cam=T, is_keyframe=True, keyframe_index=index,
+            dvo_ok=True, scale=scale, in_view_fraction=1.0, photometric_error=0.0,
+        )
+
+    def _predict(self) -> np.ndarray:
+        """Constant-velocity guess of the next ``T_world_cam``."""
+        if len(self._prev) < 2:
+            return self._prev[-1][1]
+        (_, T_a), (_, T_b) = self._prev
+        return T_b @ (se3_inverse(T_a) @ T_b)
+
+    def _record(self, index: int, T_world_cam: np.ndarray) -> None:
+        # Chained products drift off SO(3) by rounding; the constant-velocity guess would amplify it.
+        T_world_cam[:3, :3] = orthonormalize(T_world_cam[:3, :3])
+        self._poses[index] = T_world_cam
+        self._prev = [*self._prev[-1:], (index, T_world_cam)]
+
+    def _add_to_graph(self, index: int, T_world_cur: np.ndarray, kf: _Keyframe, result: DvoResult) -> None:
+        if self.graph is None:
+            return
+        self.graph.add_pose(index, T_world_cur)
+        if result.success:
+            self.graph.add_between(index, kf.index, result.T_cur_ref, result.information)
+        else:
+            prev_index, T_prev = self._prev[-1]
+            info = np.eye(6) * self.config.motion_information
+            self.graph.add_between(prev_index, index, se3_inverse(T_prev) @ T_world_cur, info)
+
+    def _track_extra(self, index: int, gray: np.ndarray, T_world_cur: np.ndarray) -> None:
+        if self.graph is None:
+            return
+        for kf in list(self._keyframes)[:-1]:
+            result = kf.reference.track(gray, se3_inverse(T_world_cur) @ kf.T_world_cam)
+            if result.success:
+                self.graph.add_between(index, kf.index, result.T_cur_ref, result.information)
+
+    def _needs_keyframe(self, kf: _Keyframe, result: DvoResult) -> bool:
+        cfg = self.config
+        T = result.T_cur_ref
+        return (
+            result.in_view_fraction < cfg.keyframe_min_in_view
+            or np.linalg.norm(T[:3, 3]) > cfg.keyframe_translation * kf.median_depth
+            or rotation_angle_deg(T) > cfg.keyframe_rotation_deg
+        )
+
+    def _new_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, colour: np.ndarray | None,
+                      T_world_cur: np.ndarray, prev: _Keyframe) -> float:
+        scale = self._metric_scale(depth)
+        if scale is None:
+            scale = align_depth_scale(
+                prev.depth, se3_inverse(T_world_cur) @ prev.T_world_cam, depth, self.K,
+                min_pixels=self.config.scale_min_pixels,
+            )
+        if scale is None:
+            logger.warning("keyframe %d: too little overlap to align the depth scale; reusing %.4g",
+                           index, self._last_scale)
+            scale = self._last_scale
+        self._push_keyframe(index, gray, depth, colour, T_world_cur, scale)
+        return scale
+
+    def _metric_scale(self, depth: np.ndarray) -> float | None:
+        if self.config.camera_height is None:
+            return None
+        plane = ground_plane_height(np.asarray(depth, dtype=np.float64), self.K)
+        if plane is None:
+            logger.info("no ground plane found; aligning the keyframe scale instead")
+            return None
+        return self.config.camera_height / plane.height
+
+    def _push_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, colour: np.ndarray | None,
+                       T_world_cam: np.ndarray, scale: float) -> None:
+        d = np.asarray(depth, dtype=np.float32)
+        d = np.where(np.isfinite(d) & (d > 0), d * np.float32(scale), 0.0).astype(np.float32)
+        valid = d > 0
+        median = float(np.median(d[valid])) if np.any(valid) else 1.0
+        self._keyframes.append(_Keyframe(
+            index=index, T_world_cam=T_world_cam, depth=d, median_depth=median,
+            reference=DvoReference(gray, d, self.K, self.config.dvo),
+        ))
+        self._map[index] = self._subsample_points(gray, d, colour)
+        self._last_scale = scale
+
+    def _subsample_points(self, gray: np.ndarray, depth: np.ndarray,
+                          colour: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        s = self.config.map_stride
+        d = depth[::s, ::s]
+        pts = unproject(d, strided_intrinsics(self.K, s)).reshape(-1, 3)
+        valid = d.ravel() > 0
+        if colour is not None:
+            cols = np.asarray(colour)[::s, ::s].reshape(-1, 3)
+        else:
+            g = np.clip(np.asarray(gray)[::s, ::s], 0, 255).astype(np.uint8).ravel()
+            cols = np.repeat(g[:, None], 3, axis=1)
+        return pts[valid].astype(np.float32), cols[valid].astype(np.uint8)

@@ -1,0 +1,264 @@
+"""Synthetic KITTI-format sequences: layout, determinism, and that images, depth and poses agree."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.conftest import shared_path
+from vo.cli import synth as synth_cli
+from vo.data.images import to_gray
+from vo.data.kitti import KittiOdometrySequence, KittiRawDrive
+from vo.data.synth import BASELINE_M, ensure_sequence, raw_drive_dir, sequence_trajectory, synth_intrinsics
+from vo.data.synth.writer import RAW_DATE, is_complete, make_params
+from vo.errors import DataError, TrajectoryFileError
+from vo.geometry import project, relative_pose, se3_exp, se3_inverse, transform_points, unproject
+from vo.trajectory_io import read_kitti
+
+#: Median absolute grey-level difference (0..255) allowed between frame t and frame t+1 (or the
+#: right image) warped into t with the ground truth, on pixels visible in both. Seen at 416x128
+#: (sequences 00, 01, 04, 09): correct 0.6-0.9 (bilinear resampling, 8-bit quantisation, mip
+#: blending); pose off by 1 degree 7.3-9.3; depth x 1.1: 1.5-2.5; stereo correct 0.35-0.4,
+#: baseline x 1.1: 1.75-2.0. The bound sits between the correct and the perturbed values.
+PHOTOMETRIC_BOUND = 1.2
+
+
+@pytest.fixture(scope="module")
+def seq_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return ensure_sequence(tmp_path_factory.mktemp("synth"), "04", frames=4, progress=False)
+
+
+def _warp(image_src: np.ndarray, depth_ref: np.ndarray, T_src_ref: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The source image sampled at the projections of the reference pixels; plus (u, v) and z there."""
+    uv, z = project(transform_points(T_src_ref, unproject(depth_ref, K)), K)
+    mx = np.nan_to_num(uv[..., 0], nan=-100.0).astype(np.float32)
+    my = np.nan_to_num(uv[..., 1], nan=-100.0).astype(np.float32)
+    warped = cv2.remap(image_src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    return warped, mx, my, z
+
+
+def _visible(depth_ref: np.ndarray, depth_src: np.ndarray, T_src_ref: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Reference pixels seen in the source: valid depth, in view, and not occluded there.
+
+    Not occluded: the source depth interpolated at the projection agrees with the projected depth
+    within 5 %, and no sky (depth 0) lies in the 3x3 neighbourhood of the projection.
+    """
+    H, W = depth_ref.shape
+    _, mx, my, z = _warp(depth_src, depth_ref, T_src_ref, K)
+    in_view = (depth_ref > 0) & (mx >= 0) & (mx <= W - 2) & (my >= 0) & (my <= H - 2)
+    d_src = cv2.remap(depth_src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    no_sky = cv2.erode(depth_src, np.ones((3, 3), np.uint8))
+    no_sky_at = no_sky[np.clip(np.round(my), 0, H - 1).astype(int), np.clip(np.round(mx), 0, W - 1).astype(int)] > 0
+    return in_view & (np.abs(d_src - z) < 0.05 * z) & no_sky_at
+
+
+def _photometric_error(ref: np.ndarray, src: np.ndarray, depth: np.ndarray, T_src_ref: np.ndarray, K: np.ndarray,
+                       mask: np.ndarray) -> float:
+    warped, *_ = _warp(src, depth, T_src_ref, K)
+    ok = mask & (warped >= 0)
+    assert ok.mean() > 0.3, "too few comparable pixels for a meaningful test"
+    return float(np.median(np.abs(warped[ok] - ref[ok])))
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    return to_gray(image).astype(np.float32)
+
+
+def test_reader_reads_what_was_written(seq_root: Path) -> None:
+    seq = KittiOdometrySequence(seq_root, "04", camera=2, with_right=True, with_depth=True)
+    assert len(seq) == 4
+    np.testing.assert_allclose(seq.K, synth_intrinsics(416, 128), atol=1e-9)
+    assert seq.K[0, 0] == pytest.approx(721.5377 * 416 / 1242)
+    assert seq.baseline == pytest.approx(BASELINE_M, abs=1e-9)
+    expected = sequence_trajectory(make_params("04", frames=4))
+    np.testing.assert_allclose(seq.gt.T_world_cam, expected, atol=1e-9)
+    np.testing.assert_allclose(seq.gt.T_world_cam[0], np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(np.diff(seq.timestamps), 0.1)
+    frame = seq[2]
+    assert frame.image.shape == (128, 416, 3) and frame.right_image.shape == (128, 416, 3)
+    sky = frame.depth == 0
+    assert 0.05 < sky.mean() < 0.6, "sky at the top, geometry below"
+    assert sky[:10].mean() > sky[-10:].mean()
+    assert frame.depth[frame.depth > 0].min() > 0.5
+
+
+def test_temporal_photometric_consistency(seq_root: Path) -> None:
+    """Frame t+1 warped into t with ground-truth depth and pose matches; 1 degree or depth x 1.1 do not.
+
+    The visibility mask comes from the ground truth and is reused for the perturbed warps, so the
+    perturbations are judged on the same pixels.
+    """
+    seq = KittiOdometrySequence(seq_root, "04", camera=2, with_depth=True)
+    K = seq.K
+    for t in range(len(seq) - 1):
+        ref, src = seq[t], seq[t + 1]
+        T_src_ref = relative_pose(src.T_world_cam_gt, ref.T_world_cam_gt)
+        mask = _visible(ref.depth, src.depth, T_src_ref, K)
+        g_ref, g_src = _gray(ref.image), _gray(src.image)
+        good = _photometric_error(g_ref, g_src, ref.depth, T_src_ref, K, mask)
+        yaw = _photometric_error(g_ref, g_src, ref.depth, se3_exp([0, np.radians(1.0), 0, 0, 0, 0]) @ T_src_ref, K, mask)
+        scaled = _photometric_error(g_ref, g_src, ref.depth * 1.1, T_src_ref, K, mask)
+        assert good < PHOTOMETRIC_BOUND, f"frame {t}: {good:.2f} grey levels with the ground truth"
+        assert yaw > PHOTOMETRIC_BOUND, f"frame {t}: a 1 degree pose error went unnoticed ({yaw:.2f})"
+        assert scaled > PHOTOMETRIC_BOUND, f"frame {t}: depth x 1.1 went unnoticed ({scaled:.2f})"
+
+
+def test_stereo_photometric_consistency(seq_root: Path) -> None:
+    """The right image warped into the left with the 0.54 m baseline matches; a wrong baseline does not.
+
+    Occlusion is judged with a disparity z-buffer: a left pixel is hidden in the right image when a
+    nearer left pixel lands on the same right pixel.
+    """
+    seq = KittiOdometrySequence(seq_root, "04", camera=2, with_right=True, with_depth=True)
+    K, frame = seq.K, seq[1]
+    H, W = frame.depth.shape
+    T_left_right = np.eye(4)
+    T_left_right[0, 3] = seq.baseline  # the right camera sits at +x of the left one
+    T_right_left = se3_inverse(T_left_right)
+    valid = frame.depth > 0
+    disparity = np.where(valid, K[0, 0] * seq.baseline / np.where(valid, frame.depth, 1.0), 0.0)
+    u_right = np.arange(W)[None, :] - disparity
+    rows = np.repeat(np.arange(H)[:, None], W, axis=1)
+    nearest = np.zeros((H, W))
+    for col in (np.floor(u_right), np.ceil(u_right)):
+        c = np.clip(col, 0, W - 1).astype(int)
+        np.maximum.at(nearest, (rows[valid], c[valid]), disparity[valid])
+    hidden = np.zeros((H, W), bool)
+    for col in (np.floor(u_right), np.ceil(u_right)):
+        c = np.clip(col, 0, W - 1).astype(int)
+        hidden |= disparity < nearest[rows, c] - 0.5
+    mask = valid & ~hidden & (u_right >= 0) & (u_right <= W - 2)
+    g_left, g_right = _gray(frame.image), _gray(frame.right_image)
+    good = _photometric_error(g_left, g_right, frame.depth, T_right_left, K, mask)
+    T_wrong = T_right_left.copy()
+    T_wrong[0, 3] *= 1.1
+    wrong = _photometric_error(g_left, g_right, frame.depth, T_wrong, K, mask)
+    assert good < PHOTOMETRIC_BOUND, f"stereo: {good:.2f} grey levels with the true baseline"
+    assert wrong > PHOTOMETRIC_BOUND, f"stereo: a 10 % baseline error went unnoticed ({wrong:.2f})"
+
+
+def test_deterministic_and_every_sequence_differs(tmp_path: Path) -> None:
+    for out in ("a", "b"):
+        synth_cli.main(["--out", str(tmp_path / out), "--seq", "07", "--frames", "3", "--width", "96", "--height",
+                        "32", "--no-progress"])
+    ensure_sequence(tmp_path / "a", "08", frames=3, width=96, height=32, progress=False)
+    files_a = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(tmp_path / "b") for p in (tmp_path / "b").rglob("*") if p.is_file())
+    seq07 = [p for p in files_a if "08" not in p.parts and p.name != "08.txt"]
+    assert seq07 == files_b and len(seq07) == 3 * 3 + 4  # 3 frames x (2 images + depth), calib, times, marker, poses
+    for rel in seq07:
+        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+    image_7 = (tmp_path / "a/sequences/07/image_2/000002.png").read_bytes()
+    image_8 = (tmp_path / "a/sequences/08/image_2/000002.png").read_bytes()
+    assert image_7 != image_8
+    T7 = read_kitti(tmp_path / "a/poses/07.txt").T_world_cam
+    T8 = read_kitti(tmp_path / "a/poses/08.txt").T_world_cam
+    assert not np.allclose(T7, T8)
+
+
+def test_poses_file_drives_the_camera(tmp_path: Path) -> None:
+    gt_file = shared_path("kitti_gt_poses", "09.txt")
+    synth_cli.main(["--out", str(tmp_path), "--seq", "19", "--poses", str(gt_file), "--frames", "5", "--width", "64",
+                    "--height", "24", "--no-progress"])
+    given = read_kitti(gt_file).T_world_cam[:5]
+    expected = np.linalg.inv(given[0]) @ given
+    written = read_kitti(tmp_path / "poses" / "19.txt").T_world_cam
+    np.testing.assert_allclose(written, expected, atol=1e-6)
+    assert len(KittiOdometrySequence(tmp_path, "19", camera=2)) == 5
+
+
+def test_raw_layout_is_readable(tmp_path: Path) -> None:
+    root = ensure_sequence(tmp_path, "12", frames=3, width=80, height=32, layout="raw", progress=False)
+    drive = KittiRawDrive(root, RAW_DATE, 12, camera=2)
+    assert drive.drive_dir == raw_drive_dir(root, "12")
+    assert len(drive) == 3
+    np.testing.assert_allclose(drive.K, synth_intrinsics(80, 32), atol=1e-9)
+    np.testing.assert_allclose(drive.timestamps, [0.0, 0.1, 0.2], atol=1e-6)
+    assert drive[0].image.shape == (32, 80, 3)
+    assert len(KittiRawDrive(root, RAW_DATE, 12, camera=3)) == 3
+
+
+def test_default_trajectory_speed_and_turns() -> None:
+    T = sequence_trajectory(make_params("00", frames=300))
+    np.testing.assert_allclose(T[0], np.eye(4), atol=1e-12)
+    steps = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
+    assert steps.min() >= 0.5 and steps.max() <= 1.5
+    forward = T[:, :3, 2]
+    heading = np.unwrap(np.arctan2(forward[:, 0], forward[:, 2]))
+    yaw_rate = np.degrees(np.diff(heading))  # + = turning right (towards +x)
+    assert np.sum(yaw_rate[yaw_rate > 0.5]) > 40.0, "no right turn"
+    assert np.sum(yaw_rate[yaw_rate < -0.5]) < -40.0, "no left turn"
+    tilt = np.degrees(np.arccos(np.clip(T[:, 1, 1], -1.0, 1.0)))  # camera down axis vs world down
+    assert 0.05 < tilt.max() < 5.0, "small pitch and roll"
+
+
+def test_ensure_sequence_caches_and_rerenders(tmp_path: Path) -> None:
+    ensure_sequence(tmp_path, "03", frames=2, width=64, height=24, progress=False)
+    image = tmp_path / "sequences/03/image_2/000000.png"
+    stamp = image.stat().st_mtime_ns
+    ensure_sequence(tmp_path, "03", frames=2, width=64, height=24, progress=False)
+    assert image.stat().st_mtime_ns == stamp, "a complete sequence with the same arguments is reused"
+    ensure_sequence(tmp_path, "03", frames=3, width=64, height=24, progress=False)
+    assert len(list((tmp_path / "sequences/03/image_2").iterdir())) == 3
+    assert json.loads((tmp_path / "sequences/03/synth.json").read_text())["frames"] == 3
+
+
+def test_interrupted_render_leaves_nothing_complete(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from vo.data.synth import writer
+
+    calls = {"n": 0}
+    original = writer.Renderer.render
+
+    def failing(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(writer.Renderer, "render", failing)
+    with pytest.raises(KeyboardInterrupt):
+        ensure_sequence(tmp_path, "05", frames=3, width=64, height=24, progress=False)
+    assert not (tmp_path / "sequences" / "05").exists()
+    assert list((tmp_path / "sequences").iterdir()) == []
+    assert not is_complete(tmp_path, make_params("05", frames=3, width=64, height=24))
+
+
+def test_refuses_to_overwrite_a_real_sequence(tmp_path: Path) -> None:
+    (tmp_path / "sequences" / "06" / "image_2").mkdir(parents=True)
+    with pytest.raises(DataError, match="not a synthetic sequence"):
+        ensure_sequence(tmp_path, "06", frames=2, width=64, height=24, progress=False)
+
+
+def test_cli_bad_poses_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 0 0 0 0 1 0\n")
+    with pytest.raises(TrajectoryFileError, match="bad.txt:1"):
+        synth_cli.main(["--out", str(tmp_path / "out"), "--seq", "01", "--poses", str(bad)])
+    with pytest.raises(TrajectoryFileError, match="not found"):
+        synth_cli.main(["--out", str(tmp_path / "out"), "--seq", "01", "--poses", str(tmp_path / "missing.txt")])
+    short = tmp_path / "short.txt"
+    short.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(TrajectoryFileError, match="fewer than the 5 frames"):
+        synth_cli.main(["--out", str(tmp_path / "out"), "--seq", "01", "--poses", str(short), "--frames", "5"])
+    from vo.cli.entry_points import _launch
+
+    assert _launch("vo.cli.synth", ["--out", str(tmp_path / "out"), "--seq", "01", "--poses", str(bad)]) == 1
+    assert "bad.txt" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "sequences" / "01").exists()
+
+
+def test_exposure_changes_and_moving_object_are_off_by_default(tmp_path: Path) -> None:
+    plain = ensure_sequence(tmp_path / "plain", "02", frames=3, width=96, height=32, progress=False)
+    extra = ensure_sequence(tmp_path / "extra", "02", frames=3, width=96, height=32, exposure_changes=True,
+                            moving_object=True, progress=False)
+    a = KittiOdometrySequence(plain, "02", camera=2, with_depth=True)
+    b = KittiOdometrySequence(extra, "02", camera=2, with_depth=True)
+    np.testing.assert_allclose(a.gt.T_world_cam, b.gt.T_world_cam)
+    moved = [np.mean(b[i].depth != a[i].depth) for i in range(3)]
+    assert min(moved) > 0.001, "the moving car shows up in the depth"
+    ratios = [b[i].image.mean() / a[i].image.mean() for i in range(3)]
+    assert np.ptp(ratios) > 0.005, "the exposure changes over time"

@@ -1,0 +1,496 @@
+"""The procedural street world: a vehicle trajectory and a street laid out around any path.
+
+World frame: KITTI camera convention, x right, y DOWN, z forward (the first camera's axes before
+re-basing), so the ground lies at larger y than the camera and the sun has negative y.
+
+Every triangle carries a material id (:mod:`vo.data.synth.materials`), an RGB tint and an affine
+map ``uv = A[:, :3] @ p + A[:, 3]`` from the 3D surface point to texture coordinates in metres,
+so colour is a function of the surface point only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+from scipy.ndimage import gaussian_filter1d
+from scipy.spatial import cKDTree
+
+from vo.data.synth import materials as mat
+
+CAMERA_HEIGHT_M = 1.65  # KITTI's colour cameras sit 1.65 m above the road
+ROAD_HALF_WIDTH_M = 4.8  # asphalt (two lanes and a parking strip each side of the centre line)
+KERB_END_M = 5.0
+PAVEMENT_END_M = 7.5
+EDGE_LINE_M = (3.3, 3.45)
+_GROUND_CELL_M = 2.0
+_MARGIN_M = 70.0
+_LEAD_IN_M, _LEAD_OUT_M = 40.0, 150.0  # road laid before the first and after the last pose
+_DOWN = np.array([0.0, 1.0, 0.0])
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """Triangles with per-triangle appearance.
+
+    Attributes:
+        vertices: float32 (V, 3) metres. triangles: int32 (T, 3), outward (counter-clockwise) winding.
+        normals: float32 (T, 3) unit outward normals. material: int16 (T,).
+        uv_affine: float32 (T, 2, 4) texture coordinates (metres) of a surface point.
+        tint: float32 (T, 3) colour multiplier.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    normals: np.ndarray
+    material: np.ndarray
+    uv_affine: np.ndarray
+    tint: np.ndarray
+
+
+@dataclass(frozen=True)
+class PathMap:
+    """Distance (metres) from every ground cell to the driven path, on a raster over x/z.
+
+    ``distance[r, c]`` is at ``x = x0 + c * res``, ``z = z0 + r * res``.
+    """
+
+    distance: np.ndarray
+    x0: float
+    z0: float
+    res: float
+
+
+@dataclass(frozen=True)
+class World:
+    """Static geometry, the path map for road markings, and an optional moving object.
+
+    ``T_world_mover`` (N, 4, 4) places ``mover`` (a mesh in its own frame) at every frame.
+    """
+
+    static: Mesh
+    path_map: PathMap
+    mover: Mesh | None = None
+    T_world_mover: np.ndarray | None = None
+
+
+class _MeshBuilder:
+    def __init__(self) -> None:
+        self.parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.n_vertices = 0
+
+    def add(self, vertices: np.ndarray, triangles: np.ndarray, material: int, tint: np.ndarray,
+            u_shift: float, v_base: float, *, centre: np.ndarray | None = None, planar: bool = False) -> None:
+        """Add triangles; flips those facing ``centre`` (convex parts) or facing down (ground)."""
+        v = np.asarray(vertices, np.float64)
+        t = np.asarray(triangles, np.int64).copy()
+        n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+        if planar:
+            flip = n[:, 1] > 0
+        else:
+            flip = np.einsum("ij,ij->i", n, v[t].mean(axis=1) - centre) < 0
+        t[flip] = t[flip][:, ::-1]
+        n[flip] = -n[flip]
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        uv = _uv_affine(n, u_shift, v_base, planar)
+        m = np.full(len(t), material, np.int16)
+        tints = np.broadcast_to(np.asarray(tint, np.float32), (len(t), 3))
+        self.parts.append((v, t + self.n_vertices, n, m, uv, tints))
+        self.n_vertices += len(v)
+
+    def box(self, centre: np.ndarray, R: np.ndarray, half: np.ndarray, material: int, tint: np.ndarray,
+            u_shift: float = 0.0, v_base: float | None = None) -> None:
+        """An oriented box; ``R`` columns are its axes in the world, ``half`` its half sizes."""
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+        vertices = centre + (corners * half) @ R.T
+        base = centre[1] + abs(R[1] @ half) if v_base is None else v_base
+        self.add(vertices, _BOX_TRIANGLES, material, tint, u_shift, base, centre=centre)
+
+    def blob(self, centre: np.ndarray, radius: np.ndarray, rng: np.random.Generator, material: int,
+             tint: np.ndarray) -> None:
+        """A lumpy ellipsoid (tree crown, hedge top)."""
+        vertices, triangles = _unit_sphere()
+        bumps = 1.0 + 0.18 * rng.uniform(-1.0, 1.0, len(vertices))
+        self.add(centre + vertices * bumps[:, None] * radius, triangles, material, tint,
+                 rng.uniform(0, 10), centre[1] + radius[1], centre=centre)
+
+    def build(self) -> Mesh:
+        v, t, n, m, uv, tint = (np.concatenate(a) for a in zip(*self.parts, strict=True))
+        return Mesh(v.astype(np.float32), t.astype(np.int32), n.astype(np.float32), m, uv.astype(np.float32),
+                    tint.astype(np.float32))
+
+
+_BOX_TRIANGLES = np.array(
+    [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]
+)
+
+
+def _unit_sphere(resolution: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) and triangles (T, 3) of a unit sphere (open3d's UV sphere)."""
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=resolution)
+    return np.asarray(sphere.vertices), np.asarray(sphere.triangles)
+
+
+def _uv_affine(normals: np.ndarray, u_shift: float, v_base: float, planar: bool) -> np.ndarray:
+    """Per-triangle (T, 2, 4) texture maps: walls use (horizontal tangent, height above v_base)."""
+    A = np.zeros((len(normals), 2, 4))
+    vertical = (np.abs(normals[:, 1]) < 0.7) & (not planar)
+    tangent = np.stack([normals[:, 2], np.zeros(len(normals)), -normals[:, 0]], axis=1)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    A[vertical, 0, :3] = tangent[vertical]
+    A[vertical, 1, 1] = -1.0
+    A[vertical, 1, 3] = v_base
+    A[~vertical, 0, 0] = 1.0
+    A[~vertical, 1, 2] = 1.0
+    A[:, 0, 3] += u_shift
+    return A
+
+
+def _yaw_matrix(heading: np.ndarray) -> np.ndarray:
+    """Rotations (..., 3, 3) about the down axis taking z (forward) to (sin h, 0, cos h)."""
+    c, s = np.cos(heading), np.sin(heading)
+    R = np.zeros(np.shape(heading) + (3, 3))
+    R[..., 0, 0], R[..., 0, 2], R[..., 1, 1], R[..., 2, 0], R[..., 2, 2] = c, s, 1.0, -s, c
+    return R
+
+
+def default_trajectory(frames: int, rng: np.random.Generator) -> np.ndarray:
+    """A drive of ``frames`` camera poses T_world_cam (N, 4, 4), the first one the identity.
+
+    Straights and smoothed turns of both directions (the first two turns have opposite signs),
+    speed 0.55-1.45 m per frame, gentle hills, small pitch and roll.
+    """
+    speed = np.clip(1.0 + 0.35 * np.sin(np.arange(frames) * 2 * np.pi / rng.uniform(80, 160) + rng.uniform(0, 6.3))
+                    + 0.08 * gaussian_filter1d(rng.standard_normal(frames), 5.0) * 4, 0.55, 1.45)
+    s_frames = np.concatenate([[0.0], np.cumsum(speed[:-1])])
+    ds = 0.1
+    length = s_frames[-1] + 1.0
+    curvature = []
+    first_sign = rng.choice([-1.0, 1.0])
+    turn = 0
+    straight = rng.uniform(15.0, 30.0)
+    while len(curvature) * ds < length + 50.0:
+        curvature += [0.0] * int(straight / ds)
+        sign = first_sign * (-1.0 if turn == 1 else 1.0) if turn < 2 else rng.choice([-1.0, 1.0])
+        radius = rng.uniform(14.0, 30.0)
+        angle = np.radians(rng.uniform(50.0, 100.0))
+        curvature += [sign / radius] * int(radius * angle / ds)
+        turn += 1
+        straight = rng.uniform(30.0, 90.0)
+    kappa = gaussian_filter1d(np.array(curvature), 4.0 / ds)
+    heading = np.concatenate([[0.0], np.cumsum(kappa[:-1]) * ds])
+    s_grid = np.arange(len(kappa)) * ds
+    hill_amp, hill_len, hill_phase = rng.uniform(0.3, 1.5), rng.uniform(150.0, 300.0), rng.uniform(0, 2 * np.pi)
+    height = hill_amp * (np.sin(2 * np.pi * s_grid / hill_len + hill_phase) - np.sin(hill_phase))
+    x = np.concatenate([[0.0], np.cumsum(np.sin(heading[:-1])) * ds])
+    z = np.concatenate([[0.0], np.cumsum(np.cos(heading[:-1])) * ds])
+    slope = np.gradient(height, ds)
+
+    def at(a: np.ndarray) -> np.ndarray:
+        return np.interp(s_frames, s_grid, a)
+
+    t = np.arange(frames)
+    pitch = np.arctan(at(slope)) + np.radians(0.4) * np.sin(t / rng.uniform(6, 12) + rng.uniform(0, 6.3))
+    roll = np.radians(0.3) * np.sin(t / rng.uniform(5, 10) + rng.uniform(0, 6.3)) - 0.02 * at(kappa) * speed**2 * 10
+    T = np.tile(np.eye(4), (frames, 1, 1))
+    T[:, :3, :3] = _yaw_matrix(at(heading)) @ _rot_x(pitch) @ _rot_z(roll)
+    T[:, :3, 3] = np.stack([at(x), -at(height), at(z)], axis=1)
+    return rebase(T)
+
+
+def _rot_x(a: np.ndarray) -> np.ndarray:
+    R = np.zeros(np.shape(a) + (3, 3))
+    c, s = np.cos(a), np.sin(a)
+    R[..., 0, 0], R[..., 1, 1], R[..., 1, 2], R[..., 2, 1], R[..., 2, 2] = 1.0, c, -s, s, c
+    return R
+
+
+def _rot_z(a: np.ndarray) -> np.ndarray:
+    R = np.zeros(np.shape(a) + (3, 3))
+    c, s = np.cos(a), np.sin(a)
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def rebase(T_world_cam: np.ndarray) -> np.ndarray:
+    """Re-express poses so that the first one is the identity (``T_0^-1 @ T_i``)."""
+    T0_inv = np.linalg.inv(T_world_cam[0])
+    return T0_inv @ T_world_cam
+
+
+@dataclass(frozen=True)
+class _Path:
+    """The driven path on the ground, densely sampled: points (M, 3), unit tangents and right normals."""
+
+    ground: np.ndarray
+    tangent: np.ndarray
+    right: np.ndarray
+    s: np.ndarray
+
+    def at(self, s: float) -> int:
+        return int(np.clip(np.searchsorted(self.s, s), 0, len(self.s) - 1))
+
+
+def _dense_path(T_world_cam: np.ndarray, step: float = 0.25) -> _Path:
+    """The path under the cameras, extended straight 40 m behind the first and 150 m past the last."""
+    centres = T_world_cam[:, :3, 3] + CAMERA_HEIGHT_M * _DOWN
+    forward = T_world_cam[:, :3, 2]
+    ahead = np.array([0.0, 0.0, 0.0])
+    ahead[[0, 2]] = forward[-1, [0, 2]] / max(float(np.linalg.norm(forward[-1, [0, 2]])), 1e-9)
+    behind = np.array([0.0, 0.0, 0.0])
+    behind[[0, 2]] = forward[0, [0, 2]] / max(float(np.linalg.norm(forward[0, [0, 2]])), 1e-9)
+    centres = np.concatenate([centres[:1] - _LEAD_IN_M * behind, centres, centres[-1:] + _LEAD_OUT_M * ahead])
+    forward = np.concatenate([forward[:1], forward, forward[-1:]])
+    seg = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    n = max(int(s[-1] / step), 1) + 1
+    s_dense = np.linspace(0.0, s[-1], n)
+    ground = np.stack([np.interp(s_dense, s, centres[:, k]) for k in range(3)], axis=1)
+    fwd = np.stack([np.interp(s_dense, s, forward[:, k]) for k in range(3)], axis=1)
+    fwd[:, 1] = 0.0
+    fwd /= np.maximum(np.linalg.norm(fwd, axis=1, keepdims=True), 1e-9)
+    right = np.stack([fwd[:, 2], np.zeros(n), -fwd[:, 0]], axis=1)
+    return _Path(ground, fwd, right, s_dense)
+
+
+def _path_map(path: _Path) -> PathMap:
+    xz = path.ground[:, [0, 2]]
+    lo = xz.min(axis=0) - _MARGIN_M
+    hi = xz.max(axis=0) + _MARGIN_M
+    res = max(0.1, float(np.sqrt(np.prod(hi - lo) / 30e6)))
+    shape = (int((hi[1] - lo[1]) / res) + 1, int((hi[0] - lo[0]) / res) + 1)
+    img = np.full(shape, 255, np.uint8)
+    pts = np.round((xz - lo) / res * 16).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(img, [pts], False, 0, thickness=1, lineType=cv2.LINE_8, shift=4)
+    dist = cv2.distanceTransform(img, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * res
+    return PathMap(dist.astype(np.float32), float(lo[0]), float(lo[1]), res)
+
+
+def lookup_distance(path_map: PathMap, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Bilinear distance to the path (metres) at world x, z; far outside the raster: 1e3."""
+    cols = ((x - path_map.x0) / path_map.res).astype(np.float32)
+    rows = ((z - path_map.z0) / path_map.res).astype(np.float32)
+    n = len(cols)
+    if n == 0:
+        return np.zeros(0, np.float32)
+    width = 512
+    pad = (-n) % width
+    out = cv2.remap(path_map.distance, np.pad(cols, (0, pad)).reshape(-1, width),
+                    np.pad(rows, (0, pad)).reshape(-1, width), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=1e3)
+    return out.reshape(-1)[:n]
+
+
+def _ground_mesh(path: _Path, b: _MeshBuilder) -> None:
+    """A height field following the path's height, within the margin of the path."""
+    xz = path.ground[:, [0, 2]]
+    lo = xz.min(axis=0) - _MARGIN_M
+    hi = xz.max(axis=0) + _MARGIN_M
+    gx = np.arange(lo[0], hi[0] + _GROUND_CELL_M, _GROUND_CELL_M)
+    gz = np.arange(lo[1], hi[1] + _GROUND_CELL_M, _GROUND_CELL_M)
+    X, Z = np.meshgrid(gx, gz)
+    dist, nearest = cKDTree(xz).query(np.stack([X.ravel(), Z.ravel()], axis=1))
+    Y = path.ground[nearest, 1].reshape(X.shape)
+    near = (dist < _MARGIN_M).reshape(X.shape)
+    idx = np.arange(X.size).reshape(X.shape)
+    a, bb, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    keep = (near[:-1, :-1] | near[:-1, 1:] | near[1:, :-1] | near[1:, 1:]).ravel()
+    tris = np.concatenate([np.stack([a, c, bb], -1).reshape(-1, 3)[keep], np.stack([bb, c, d], -1).reshape(-1, 3)[keep]])
+    vertices = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+    b.add(vertices, tris, mat.GROUND, np.ones(3), 0.0, 0.0, planar=True)
+
+
+class _Placer:
+    """Keeps objects off the road and off each other, using the path map's raster."""
+
+    def __init__(self, path_map: PathMap) -> None:
+        self.map = path_map
+        self.occupied = np.zeros(path_map.distance.shape, np.uint8)
+
+    def try_place(self, centre: np.ndarray, axis_u: np.ndarray, half_u: float, half_w: float, min_road: float) -> bool:
+        """Reserve an oriented rectangle (centre, unit horizontal axis, half sizes) if it is free."""
+        axis_w = np.array([axis_u[2], 0.0, -axis_u[0]])
+        corners = [centre + su * half_u * axis_u + sw * half_w * axis_w for su in (-1, 1) for sw in (-1, 1)]
+        ring = np.array([corners[0], corners[1], corners[3], corners[2]])[:, [0, 2]]
+        px = np.round((ring - [self.map.x0, self.map.z0]) / self.map.res).astype(np.int32)
+        h, w = self.occupied.shape
+        if px.min() < 0 or px[:, 0].max() >= w or px[:, 1].max() >= h:
+            return False
+        mask = np.zeros((px[:, 1].max() - px[:, 1].min() + 3, px[:, 0].max() - px[:, 0].min() + 3), np.uint8)
+        off = px.min(axis=0) - 1
+        cv2.fillConvexPoly(mask, (px - off).reshape(-1, 1, 2), 1)
+        r0, c0 = off[1], off[0]
+        window = (slice(max(r0, 0), r0 + mask.shape[0]), slice(max(c0, 0), c0 + mask.shape[1]))
+        mask = mask[: self.occupied[window].shape[0], : self.occupied[window].shape[1]].astype(bool)
+        if self.occupied[window][mask].any() or (self.map.distance[window][mask] < min_road).any():
+            return False
+        self.occupied[window][mask] = 1
+        return True
+
+
+def _car(b: _MeshBuilder, ground: np.ndarray, R: np.ndarray, rng: np.random.Generator, tint: np.ndarray) -> None:
+    """A parked or moving car: body, cabin and wheels (ground = point under its centre)."""
+    length, width = rng.uniform(3.8, 4.8), rng.uniform(1.65, 1.9)
+    body_h, cabin_h = rng.uniform(0.55, 0.75), rng.uniform(0.45, 0.6)
+    up = -_DOWN
+    u_shift = rng.uniform(0, 4)
+    b.box(ground + up * (0.3 + body_h / 2), R, np.array([width / 2, body_h / 2, length / 2]), mat.PAINT, tint, u_shift)
+    cabin_c = ground + up * (0.3 + body_h + cabin_h / 2) - R[:, 2] * rng.uniform(0.0, 0.4)
+    b.box(cabin_c, R, np.array([width / 2 - 0.1, cabin_h / 2, length * 0.28]), mat.GLASS, np.ones(3), u_shift)
+    for sx in (-1, 1):
+        for sz in (-1, 1):
+            wc = ground + up * 0.32 + R[:, 0] * sx * (width / 2 - 0.18) + R[:, 2] * sz * (length / 2 - 0.75)
+            b.box(wc, R, np.array([0.12, 0.32, 0.32]), mat.RUBBER, np.ones(3))
+
+
+_CAR_COLOURS = np.array([[0.8, 0.1, 0.08], [0.1, 0.2, 0.6], [0.9, 0.9, 0.9], [0.15, 0.15, 0.15],
+                         [0.5, 0.5, 0.52], [0.1, 0.4, 0.2], [0.85, 0.7, 0.2], [0.35, 0.2, 0.1]])
+
+
+def _frame_at(path: _Path, i: int) -> np.ndarray:
+    """World rotation whose columns are (right, down, forward) of the path at sample i."""
+    return np.stack([path.right[i], _DOWN, path.tangent[i]], axis=1)
+
+
+def _street(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.random.Generator) -> None:
+    """Buildings, background blocks, walls, hedges, kiosks, poles, trees and parked cars."""
+    up = -_DOWN
+    length = path.s[-1]
+    for side in (-1.0, 1.0):
+        s = rng.uniform(-10.0, 5.0)
+        while s < length + 20.0:
+            if rng.random() < 0.25:  # an open area: grass, trees, a wall or hedge, a distant block
+                gap = rng.uniform(12.0, 35.0)
+                _open_area(path, placer, b, rng, side, s, gap)
+                s += gap
+                continue
+            width, depth = rng.uniform(8.0, 24.0), rng.uniform(8.0, 16.0)
+            setback = rng.uniform(PAVEMENT_END_M + 0.2, 11.0)
+            i = path.at(s + width / 2)
+            R = _frame_at(path, i)
+            height = rng.uniform(5.0, 22.0)
+            base = path.ground[i] + side * path.right[i] * (setback + depth / 2)
+            centre = base + up * (height / 2 - 1.0)
+            if placer.try_place(base, path.tangent[i], width / 2, depth / 2, PAVEMENT_END_M):
+                material = int(rng.choice(mat.FACADES))
+                tint = rng.uniform(0.8, 1.15, 3) * rng.uniform(0.85, 1.1)
+                b.box(centre, R, np.array([depth / 2, height / 2, width / 2]), material, tint,
+                      rng.uniform(0, 12), v_base=float(path.ground[i][1]))
+            s += width + rng.uniform(0.0, 3.0)
+        _street_furniture(path, placer, b, rng, side)
+
+
+def _tree(b: _MeshBuilder, ground: np.ndarray, rng: np.random.Generator) -> None:
+    up = -_DOWN
+    trunk_h = rng.uniform(2.2, 3.5)
+    b.box(ground + up * (trunk_h / 2 - 0.2), np.eye(3), np.array([0.15, trunk_h / 2 + 0.2, 0.15]), mat.BARK,
+          rng.uniform(0.8, 1.2, 3), rng.uniform(0, 2))
+    radius = rng.uniform(1.3, 2.4)
+    r = np.array([radius * rng.uniform(0.85, 1.15), radius * rng.uniform(0.8, 1.1), radius * rng.uniform(0.85, 1.15)])
+    b.blob(ground + up * (trunk_h + r[1] * 0.7), r, rng, mat.FOLIAGE, rng.uniform(0.8, 1.2, 3))
+
+
+def _open_area(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.random.Generator, side: float,
+               s0: float, gap: float) -> None:
+    up = -_DOWN
+    for _ in range(int(rng.integers(1, 5))):
+        i = path.at(s0 + rng.uniform(0, gap))
+        pos = path.ground[i] + side * path.right[i] * rng.uniform(PAVEMENT_END_M + 1.5, 25.0)
+        if placer.try_place(pos, path.tangent[i], 1.0, 1.0, PAVEMENT_END_M + 0.5):
+            _tree(b, pos, rng)
+    i = path.at(s0 + gap / 2)
+    R = _frame_at(path, i)
+    if rng.random() < 0.5:  # a wall or a hedge along the back of the pavement
+        length, height = rng.uniform(4.0, gap * 0.8 + 4.0), rng.uniform(0.8, 2.0)
+        hedge = rng.random() < 0.4
+        pos = path.ground[i] + side * path.right[i] * (PAVEMENT_END_M + 0.6)
+        if placer.try_place(pos, path.tangent[i], length / 2, 0.35, PAVEMENT_END_M):
+            b.box(pos + up * (height / 2 - 0.2), R, np.array([0.3, height / 2 + 0.2, length / 2]),
+                  mat.FOLIAGE if hedge else mat.CONCRETE, rng.uniform(0.8, 1.15, 3), rng.uniform(0, 8),
+                  v_base=float(pos[1]))
+    if rng.random() < 0.7:  # a block further back: depth variety in the open area
+        width, depth, height = rng.uniform(10, 30), rng.uniform(8, 20), rng.uniform(6, 30)
+        pos = path.ground[i] + side * path.right[i] * rng.uniform(22.0, 45.0)
+        if placer.try_place(pos, path.tangent[i], width / 2, depth / 2, PAVEMENT_END_M + 8.0):
+            b.box(pos + up * (height / 2 - 1.0), R, np.array([depth / 2, height / 2, width / 2]),
+                  int(rng.choice(mat.FACADES)), rng.uniform(0.75, 1.15, 3), rng.uniform(0, 12), v_base=float(pos[1]))
+
+
+def _street_furniture(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.random.Generator, side: float) -> None:
+    up = -_DOWN
+    length = path.s[-1] + 20.0
+    s = rng.uniform(0.0, 20.0)
+    while s < length:  # poles (street lights, signs)
+        i = path.at(s)
+        pos = path.ground[i] + side * path.right[i] * 5.6
+        if placer.try_place(pos, path.tangent[i], 0.2, 0.2, 5.2):
+            height = rng.uniform(3.5, 7.5)
+            b.box(pos + up * (height / 2 - 0.2), _frame_at(path, i), np.array([0.08, height / 2 + 0.2, 0.08]),
+                  mat.METAL, rng.uniform(0.7, 1.2) * np.ones(3), rng.uniform(0, 2))
+            b.box(pos + up * (height - 0.2) - side * path.right[i] * 0.6, _frame_at(path, i),
+                  np.array([0.7, 0.08, 0.12]), mat.METAL, np.ones(3))
+        s += rng.uniform(18.0, 40.0)
+    s = rng.uniform(0.0, 15.0)
+    while s < length:  # pavement trees
+        i = path.at(s)
+        pos = path.ground[i] + side * path.right[i] * 6.6
+        if placer.try_place(pos, path.tangent[i], 0.3, 0.3, 6.0):
+            _tree(b, pos, rng)
+        s += rng.uniform(8.0, 30.0)
+    s = rng.uniform(0.0, 10.0)
+    while s < length:  # parked cars, in rows with gaps
+        i = path.at(s)
+        pos = path.ground[i] + side * path.right[i] * rng.uniform(3.9, 4.1)
+        if rng.random() < 0.55 and placer.try_place(pos, path.tangent[i], 2.5, 1.0, 2.9):
+            colour = _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))] * rng.uniform(0.85, 1.1)
+            _car(b, pos, _yaw_jitter(_frame_at(path, i), rng), rng, colour)
+        s += rng.uniform(5.2, 9.0)
+    s = rng.uniform(0.0, 40.0)
+    while s < length:  # kiosks, bus shelters, bins: occluders on the pavement
+        i = path.at(s)
+        pos = path.ground[i] + side * path.right[i] * rng.uniform(6.4, 7.0)
+        half = np.array([rng.uniform(0.3, 0.8), rng.uniform(0.5, 1.3), rng.uniform(0.3, 2.0)])
+        if placer.try_place(pos, path.tangent[i], half[2], half[0], 5.5):
+            b.box(pos + up * (half[1] - 0.1), _frame_at(path, i), half + [0, 0.1, 0],
+                  int(rng.choice([mat.PANELS, mat.METAL, mat.CONCRETE])), rng.uniform(0.6, 1.2, 3), rng.uniform(0, 8),
+                  v_base=float(pos[1]))
+        s += rng.uniform(20.0, 60.0)
+
+
+def _yaw_jitter(R: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    return R @ _yaw_matrix(np.radians(rng.uniform(-4.0, 4.0)))
+
+
+def _mover(path: _Path, T_world_cam: np.ndarray, rng: np.random.Generator) -> tuple[Mesh, np.ndarray]:
+    """A car driving in the left lane, 8-25 m ahead of the camera, with varying relative speed."""
+    b = _MeshBuilder()
+    _car(b, np.zeros(3), np.eye(3), rng, _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))])
+    centres = T_world_cam[:, :3, 3]
+    s_cam = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
+    t = np.arange(len(T_world_cam))
+    ahead = 16.0 + 8.0 * np.sin(t / rng.uniform(25.0, 40.0) + rng.uniform(0, 6.3))
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    for k, s in enumerate(s_cam + ahead + _LEAD_IN_M):  # the path starts _LEAD_IN_M behind the first camera
+        i = path.at(s)
+        T[k, :3, :3] = _frame_at(path, i)
+        T[k, :3, 3] = path.ground[i] - 1.7 * path.right[i]
+    return b.build(), T
+
+
+def build_world(T_world_cam: np.ndarray, rng: np.random.Generator, *, moving_object: bool = False) -> World:
+    """Lay a street out around the camera path ``T_world_cam`` (N, 4, 4).
+
+    The road follows the path (continued straight before its start and after its end) (the camera drives on its centre line, 1.65 m above it); objects are
+    placed with ``rng`` and kept off every part of the path (loops included).
+    """
+    path = _dense_path(T_world_cam)
+    path_map = _path_map(path)
+    placer = _Placer(path_map)
+    b = _MeshBuilder()
+    _ground_mesh(path, b)
+    _street(path, placer, b, rng)
+    mover, T_world_mover = _mover(path, T_world_cam, rng) if moving_object else (None, None)
+    return World(b.build(), path_map, mover, T_world_mover)

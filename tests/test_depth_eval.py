@@ -1,0 +1,123 @@
+"""Depth evaluation: LiDAR projection on real KITTI scans, the metrics, and vo-eval-depth end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.conftest import shared_path
+from training.depth_eval import (
+    compute_depth_metrics,
+    evaluate_image,
+    garg_crop_mask,
+    kitti_object_samples,
+    lidar_depth_map,
+    object_calib_projection,
+    raw_calib_projection,
+    read_velodyne,
+)
+from vo.data.kitti import parse_kitti_calib
+from vo.errors import DataError
+
+
+@pytest.fixture(scope="module")
+def object_frames() -> list[tuple[np.ndarray, np.ndarray]]:
+    return list(kitti_object_samples(shared_path("kitti_object")))
+
+
+def test_lidar_projection_on_real_scans(object_frames) -> None:
+    assert len(object_frames) == 3
+    for image, depth in object_frames:
+        assert depth.shape == image.shape[:2]
+        valid = depth[depth > 0]
+        assert 18_000 <= valid.size <= 21_000, valid.size  # about 19-20k pixels per image
+        assert 4.0 <= valid.min() < 5.0 and 70.0 < valid.max() <= 80.0
+        rows = np.nonzero(depth.any(axis=1))[0]
+        assert rows.min() > 0.2 * depth.shape[0]  # the LiDAR sees nothing in the top of the image
+
+
+def test_raw_calibration_gives_the_same_projection(tmp_path: Path) -> None:
+    path = shared_path("kitti_object", "calib", "000000.txt")
+    c = parse_kitti_calib(path)
+    Tr = c["Tr_velo_to_cam"].reshape(3, 4)
+    fmt = lambda a: " ".join(f"{x:.12e}" for x in np.ravel(a))  # noqa: E731
+    (tmp_path / "calib_cam_to_cam.txt").write_text(f"P_rect_02: {fmt(c['P2'])}\nR_rect_00: {fmt(c['R0_rect'])}\n")
+    (tmp_path / "calib_velo_to_cam.txt").write_text(f"R: {fmt(Tr[:, :3])}\nT: {fmt(Tr[:, 3])}\n")
+    np.testing.assert_allclose(raw_calib_projection(tmp_path, 2), object_calib_projection(path, 2), rtol=1e-12)
+    points = read_velodyne(shared_path("kitti_object", "velodyne", "000000.bin"))
+    near = lidar_depth_map(points, object_calib_projection(path, 2), (370, 1224))
+    assert near.dtype == np.float32 and np.count_nonzero(near) > 0
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(b"\0" * 6)
+    with pytest.raises(DataError, match="float32 quadruples"):
+        read_velodyne(bad)
+
+
+def test_nearest_point_wins() -> None:
+    P = np.array([[10.0, 0, 2, 0], [0, 10.0, 2, 0], [0, 0, 1, 0]])  # identity extrinsics
+    points = np.array([[0.0, 0.0, 5.0, 0], [0.0, 0.0, 3.0, 0], [0.0, 0.0, -2.0, 0], [100.0, 0, 1.0, 0]])
+    depth = lidar_depth_map(points, P, (5, 5))
+    assert depth[2, 2] == 3.0 and np.count_nonzero(depth) == 1  # behind the camera and outside: dropped
+
+
+def _gt(rng: np.random.Generator) -> np.ndarray:
+    gt = rng.uniform(2.0, 60.0, size=(60, 200)).astype(np.float32)
+    gt[rng.random(gt.shape) < 0.7] = 0.0  # sparse like LiDAR
+    return gt
+
+
+def test_perfect_and_scaled_predictions(rng: np.random.Generator) -> None:
+    gt = _gt(rng)
+    pred = np.where(gt > 0, gt, 10.0)
+    m = evaluate_image(gt, pred)
+    assert m.abs_rel == pytest.approx(0.0, abs=1e-6) and m.rmse == pytest.approx(0.0, abs=1e-4) and m.a1 == 1.0
+    scaled = evaluate_image(gt, 0.137 * pred)  # median scaling removes any global scale
+    assert scaled.abs_rel == pytest.approx(0.0, abs=1e-6) and scaled.a1 == 1.0
+    unscaled = evaluate_image(gt, 0.137 * pred, median_scaling=False)
+    assert unscaled.a1 == 0.0
+
+
+def test_known_perturbation_gives_the_analytic_errors(rng: np.random.Generator) -> None:
+    gt = rng.uniform(2.0, 60.0, size=5000)
+    eps = 0.1
+    m = compute_depth_metrics(gt, gt * (1 + eps))
+    assert m.abs_rel == pytest.approx(eps)
+    assert m.sq_rel == pytest.approx(eps**2 * gt.mean())
+    assert m.rmse == pytest.approx(eps * np.sqrt(np.mean(gt**2)))
+    assert m.rmse_log == pytest.approx(np.log(1 + eps))
+    assert (m.a1, m.a2, m.a3) == (1.0, 1.0, 1.0)
+    half = compute_depth_metrics(gt, np.where(np.arange(gt.size) % 2 == 0, gt * 1.3, gt))
+    assert half.a1 == pytest.approx(0.5) and half.a2 == 1.0 and half.abs_rel == pytest.approx(0.15)
+
+
+def test_protocol_masks() -> None:
+    gt = np.zeros((100, 300), dtype=np.float32)
+    mask = garg_crop_mask(100, 300)
+    assert not mask[:40].any() and mask[41:99, 11:289].all()
+    gt[:30] = 10.0  # only above the Garg crop
+    assert evaluate_image(gt, np.ones_like(gt)) is None
+    gt[60, 150] = 90.0  # beyond 80 m: ignored by Eigen, and beyond 70 m by Make3D
+    gt[60, 151] = 20.0
+    assert evaluate_image(gt, np.full_like(gt, 5.0)).abs_rel == pytest.approx(0.0, abs=1e-6)
+    gt[:30] = 0.0  # (the Make3D central crop of a 300-wide image covers every row of these 100)
+    assert evaluate_image(gt, np.full_like(gt, 5.0), protocol="make3d").abs_rel == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(DataError, match="unknown depth protocol"):
+        evaluate_image(gt, gt, protocol="nyu")
+
+
+def test_vo_eval_depth_on_a_checkpoint(tmp_path: Path) -> None:
+    from training.cli_eval_depth import main
+    from training.nets import DepthNet
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "model.pt"
+    torch.save({"depth_net": DepthNet(width=0.125).state_dict(), "width": 0.125, "input_size": [32, 104]}, ckpt)
+    out = tmp_path / "eval.json"
+    assert main(["--model", str(ckpt), "--kitti-object", str(shared_path("kitti_object")), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["protocol"] == "eigen" and len(doc["per_image"]) == 3
+    assert 0.0 < doc["mean"]["abs_rel"] < 5.0 and 0.0 <= doc["mean"]["a1"] <= 1.0

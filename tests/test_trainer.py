@@ -1,0 +1,202 @@
+"""The training loop: every configuration learns on a synthetic clip, exact resume after kill -9,
+the guards, and two-process DDP with gloo."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from training.config import load_train_config
+from training.data import TripletDataset
+from training.guards import CollapseDetector, DepthCollapseError, NonFiniteLossError
+from training.trainer import build_models, evaluate_loss, train
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "training" / "configs"
+STEPS = 60
+#: Learning rates for a short test run: 1e-3 makes the Pose-CNN runs learn within STEPS; DDVO
+#: from scratch keeps the paper's 1e-4 (at 1e-3 its tiny network overshoots on this clip).
+TEST_LR = {"baseline": 1e-3, "posecnn": 1e-3, "hybrid": 1e-3, "ddvo": 1e-4}
+
+
+def _overrides(root: Path, **extra: object) -> list[str]:
+    """A tiny setting: one synthetic world at 104x32, width 1/8 networks, one CPU thread."""
+    values = {
+        "data.source": "synthetic", "data.root": root / "synth", "data.sequences": "[50]", "data.cameras": "[2]",
+        "data.synth_frames": 20, "data.height": 32, "data.width": 104, "data.cache_dir": root / "cache",
+        "model.width": 0.125, "model.pose_width": 0.25, "schedule.batch_size": 2, "schedule.threads": 1,
+        "schedule.steps": STEPS, "schedule.checkpoint_every": 1000, "schedule.device": "cpu",
+    }
+    values.update(extra)
+    return [f"{k}={v}" for k, v in values.items()]
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("train")
+
+
+@pytest.fixture(scope="module")
+def trained(workdir: Path) -> dict:
+    """Runs of the four configurations, trained on first use and shared by the tests."""
+    runs: dict = {}
+
+    def run(name: str, **extra: object):
+        if name not in runs:
+            if name == "hybrid":
+                extra["model.init_checkpoint"] = run("posecnn")[1].checkpoint
+            extra.setdefault("optim.lr", TEST_LR[name])
+            cfg = load_train_config(CONFIGS / f"{name}.yaml", _overrides(workdir, **extra))
+            runs[name] = (cfg, train(cfg, workdir / name, progress=False))
+        return runs[name]
+
+    return run
+
+
+def _loss_of(cfg, checkpoint: Path | None, cache: Path) -> float:
+    depth_net, strategy = build_models(cfg)
+    if checkpoint is not None:
+        ckpt = torch.load(checkpoint, weights_only=True)
+        depth_net.load_state_dict(ckpt["depth_net"])
+        if strategy.pose_net is not None:
+            strategy.pose_net.load_state_dict(ckpt["pose_net"])
+    return evaluate_loss(depth_net, strategy, TripletDataset(cache), cfg.loss, torch.device("cpu"))["photometric"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["baseline", "posecnn", "ddvo", "hybrid"])
+def test_training_lowers_the_photometric_loss(trained, workdir: Path, name: str) -> None:
+    cfg, summary = trained(name)
+    assert summary.steps == STEPS
+    before = _loss_of(cfg, None, workdir / "cache")  # seeded initial weights (hybrid: the posecnn checkpoint)
+    after = _loss_of(cfg, summary.checkpoint, workdir / "cache")
+    print(f"{name}: photometric loss {before:.4f} -> {after:.4f}")
+    assert after < 0.98 * before
+    ckpt = torch.load(summary.checkpoint, weights_only=True)
+    assert ckpt["step"] == STEPS and ckpt["config"]["model"]["pose"] == cfg.model.pose
+    assert ckpt["input_size"] == [32, 104] and ckpt["width"] == 0.125
+    assert (ckpt["pose_net"] is None) == (name == "ddvo")
+    log = (workdir / name / "train_log.csv").read_text().splitlines()
+    assert log[0].split(",")[:6] == ["step", "epoch", "total", "photometric", "smoothness", "mean_inv_depth"]
+    assert len(log) == STEPS + 1
+    assert (workdir / name / "config.yaml").is_file() and any((workdir / name / "tb").iterdir())
+
+
+def test_hybrid_keeps_the_pose_cnn_frozen(trained) -> None:
+    _, posecnn = trained("posecnn")
+    _, hybrid = trained("hybrid")
+    start = torch.load(posecnn.checkpoint, weights_only=True)
+    end = torch.load(hybrid.checkpoint, weights_only=True)
+    assert all(torch.equal(start["pose_net"][k], v) for k, v in end["pose_net"].items())
+    assert not all(torch.equal(start["depth_net"][k], v) for k, v in end["depth_net"].items())
+
+
+def test_existing_run_is_not_overwritten(trained, workdir: Path) -> None:
+    cfg, _ = trained("posecnn")
+    with pytest.raises(Exception, match="already holds checkpoints; pass --resume"):
+        train(cfg, workdir / "posecnn", progress=False)
+
+
+def _cli(out: Path, root: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "training.cli_train", "--config", str(CONFIGS / "posecnn.yaml"), "--out", str(out),
+            "--no-progress", *_overrides(root), *extra]
+
+
+def _run_env() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": os.environ.get("ATEN_CPU_CAPABILITY", "avx2")}
+
+
+@pytest.mark.slow
+def test_resume_after_kill_is_bit_exact(trained, workdir: Path) -> None:
+    trained("posecnn")  # the cache exists, so the subprocesses start training at once
+    steps = ["schedule.steps=10", "schedule.checkpoint_every=3"]
+    straight, killed = workdir / "straight", workdir / "killed"
+    subprocess.run(_cli(straight, workdir, "--deterministic", *steps), check=True, env=_run_env(), timeout=300)
+
+    proc = subprocess.Popen(_cli(killed, workdir, "--deterministic", "schedule.steps=100000", "schedule.checkpoint_every=3"),
+                            env=_run_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    while not (killed / "checkpoints" / "step_00000003.pt").exists():
+        assert proc.poll() is None and time.monotonic() < deadline, "the training subprocess ended before its first checkpoint"
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL
+    saved = sorted((killed / "checkpoints").glob("step_*.pt"))
+    assert int(saved[-1].stem.split("_")[1]) < 10, "killed too late to prove a resume"
+
+    subprocess.run(_cli(killed, workdir, "--deterministic", "--resume", *steps), check=True, env=_run_env(), timeout=300)
+    a = torch.load(straight / "checkpoints" / "step_00000010.pt", weights_only=True)
+    b = torch.load(killed / "checkpoints" / "step_00000010.pt", weights_only=True)
+    for net in ("depth_net", "pose_net"):
+        assert a[net].keys() == b[net].keys()
+        assert all(torch.equal(a[net][k], b[net][k]) for k in a[net]), f"{net} differs after resume"
+    for key, state in a["optimizer"]["state"].items():
+        assert all(torch.equal(state[n], b["optimizer"]["state"][key][n]) for n in ("exp_avg", "exp_avg_sq"))
+    rows_a = (straight / "train_log.csv").read_text().splitlines()
+    rows_b = (killed / "train_log.csv").read_text().splitlines()
+    assert [r.split(",")[:6] for r in rows_a] == [r.split(",")[:6] for r in rows_b]
+
+
+def _nan_in(term: str):
+    from training import trainer
+
+    real = trainer.compute_losses
+
+    def wrapped(*args, **kwargs):
+        out = real(*args, **kwargs)
+        terms = dict(out.terms)
+        terms[term] = terms[term] * float("nan")
+        return dataclasses.replace(out, terms=terms, total=out.total + terms[term])
+
+    return wrapped
+
+
+def test_nan_guard_names_the_term(trained, workdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    trained("posecnn")
+    from training import trainer
+
+    monkeypatch.setattr(trainer, "compute_losses", _nan_in("smoothness/s3"))
+    cfg = load_train_config(CONFIGS / "posecnn.yaml", _overrides(workdir, **{"schedule.steps": 3}))
+    with pytest.raises(NonFiniteLossError, match=r"step 1: non-finite loss term 'smoothness/s3'"):
+        train(cfg, workdir / "nan", progress=False)
+    assert not list((workdir / "nan" / "checkpoints").glob("*.pt")) if (workdir / "nan" / "checkpoints").exists() else True
+
+
+def test_depth_collapse_is_detected(trained, workdir: Path) -> None:
+    trained("posecnn")
+    extra = {"schedule.steps": 10, "guards.collapse_inv_depth": 20.0, "guards.collapse_patience": 3}  # 20 > 10.01, the output ceiling
+    cfg = load_train_config(CONFIGS / "baseline.yaml", _overrides(workdir, **extra))
+    with pytest.raises(DepthCollapseError, match=r"step 3: depth collapse: the mean inverse depth has been below 20"):
+        train(cfg, workdir / "collapse", progress=False)
+    detector = CollapseDetector(0.02, 2)
+    detector.update(1, 0.01)
+    detector.update(2, 0.5)  # a healthy step resets the count
+    detector.update(3, 0.01)
+    with pytest.raises(DepthCollapseError):
+        detector.update(4, 0.01)
+
+
+@pytest.mark.slow
+def test_ddp_two_cpu_ranks_end_with_identical_weights(trained, workdir: Path) -> None:
+    trained("posecnn")
+    out = workdir / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes=1", "--nproc_per_node=2",
+           "-m", "training.cli_train", "--config", str(CONFIGS / "posecnn.yaml"), "--out", str(out), "--no-progress",
+           *_overrides(workdir, **{"schedule.steps": 4, "schedule.batch_size": 1})]
+    subprocess.run(cmd, check=True, env=_run_env(), timeout=300, capture_output=True)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["steps"] == 4
+    assert len(summary["weight_digests"]) == 2 and summary["weight_digests"][0] == summary["weight_digests"][1]
+    cfg = load_train_config(CONFIGS / "posecnn.yaml", _overrides(workdir))
+    depth_net, _ = build_models(cfg)
+    trained_state = torch.load(out / "checkpoints" / "step_00000004.pt", weights_only=True)["depth_net"]
+    assert not all(torch.equal(v, trained_state[k]) for k, v in depth_net.state_dict().items())

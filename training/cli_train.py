@@ -1,0 +1,68 @@
+"""``vo-train``: train the Depth-CNN with one of the paper's configurations.
+
+    vo-train --config training/configs/ddvo.yaml --out runs/ddvo data.root=/data/kitti_raw ...
+    vo-train --out runs/ddvo --resume                  # after a crash or kill -9: continues exactly
+    torchrun --nproc_per_node=4 -m training.cli_train --config ... --out ...   # multi-GPU / multi-node
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("ATEN_CPU_CAPABILITY", "avx2")  # before torch; see training/cli.py
+
+import yaml  # noqa: E402
+
+from vo.errors import ConfigError  # noqa: E402
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vo-train", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    parser.add_argument("--config", type=Path, help="YAML config (training/configs/{baseline,posecnn,ddvo,hybrid}.yaml); "
+                        "with --resume and no --config, the run's saved config is used")
+    parser.add_argument("--out", type=Path, help="output folder (logs, TensorBoard, checkpoints); default runs/<config name>")
+    parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    parser.add_argument("--deterministic", action="store_true",
+                        help="deterministic algorithms and seeds (bit-exact reruns and resumes on CPU); same as schedule.deterministic=true")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in batch jobs)")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. schedule.steps=1000")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from training.config import load_train_config
+    from training.trainer import train
+
+    args = _parser().parse_intermixed_args(argv)
+    if args.config is None and not (args.resume and args.out):
+        raise ConfigError("--config is required (or --resume with the --out of an existing run)")
+    out = args.out or Path("runs") / args.config.stem
+    if args.config is not None:
+        cfg = load_train_config(args.config, args.overrides)
+    else:
+        saved = out / "config.yaml"
+        if not saved.is_file():
+            raise ConfigError(f"{saved}: no saved config to resume from; pass --config")
+        cfg = load_train_config(saved, args.overrides, base=yaml.safe_load(saved.read_text())["config"])
+    if args.deterministic:
+        cfg = dataclasses.replace(cfg, schedule=dataclasses.replace(cfg.schedule, deterministic=True))
+    summary = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"trained {summary.steps} steps; checkpoint {summary.checkpoint}")
+        if summary.last:
+            print(f"last step: loss {summary.last['total']:.4f}, photometric {summary.last['photometric']:.4f}, "
+                  f"mean inverse depth {summary.last['mean_inv_depth']:.4f}")
+        for key, value in summary.validation.items():
+            print(f"validation {key}: {value:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    from vo.cli.entry_points import _launch
+
+    sys.exit(_launch("training.cli_train"))

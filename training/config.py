@@ -1,0 +1,120 @@
+"""Training configuration: frozen dataclasses with a comment per key (YAML files in ``configs/``).
+
+Load with ``vo.config.load_config(TrainConfig, "training/configs/ddvo.yaml", ["optim.lr=2e-4"])``:
+defaults here, the YAML over them, ``key=value`` overrides over that; unknown keys are refused.
+The four files in ``training/configs/`` are the configurations of the paper's section 5.1.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from training.ddvo import DdvoTorchConfig
+from training.model import LossConfig
+from vo.config import load_config
+from vo.errors import ConfigError
+
+DATA_SOURCES = ("synthetic", "kitti_raw", "kitti_odometry", "cityscapes", "prepared")
+POSE_STRATEGIES = ("posecnn", "ddvo", "hybrid")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the triplets come from and how they are prepared (``vo-prepare``)."""
+
+    source: str = "synthetic"  # synthetic | kitti_raw | kitti_odometry | cityscapes | prepared (use cache_dir as is)
+    root: str = ""  # dataset root; synthetic: where worlds are rendered (empty = vo.data.synth.default_cache_dir())
+    sequences: tuple[str, ...] = ("50", "51", "52", "53")  # synthetic ids (50..99) or odometry ids (empty = 00..08)
+    cameras: tuple[int, ...] = (2, 3)  # KITTI colour cameras; each is its own monocular clip
+    eigen_test_split: str = ""  # kitti_raw: the Eigen test list whose drives are excluded (required for kitti_raw)
+    cityscapes_split: str = "train"  # cityscapes: leftImg8bit_sequence/<split>
+    synth_frames: int = 200  # synthetic: frames rendered per world
+    height: int = 128  # training image height (paper: 128)
+    width: int = 416  # training image width (paper: 416)
+    min_flow_px: float = 1.0  # static-frame removal: drop frames with mean Farneback flow under this (pixels)
+    cache_dir: str = ""  # prepared triplets; empty = <out>/../prepared/<source>-<settings hash>
+    flip: bool = True  # random horizontal flip of whole triplets (cx adjusted)
+    val_sequence: str = ""  # synthetic id (50..99, not in sequences) held out for validation; empty = no validation
+    val_frames: int = 40  # frames of the validation world
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Networks and the pose strategy."""
+
+    width: float = 1.0  # Depth-CNN channel multiplier (paper: 1)
+    pose_width: float = 1.0  # Pose-CNN channel multiplier
+    pose: str = "posecnn"  # posecnn (Pose-CNN) | ddvo (DDVO from identity) | hybrid (Pose-CNN initialises DDVO)
+    ddvo: DdvoTorchConfig = field(default_factory=DdvoTorchConfig)  # DDVO levels and iterations (ddvo, hybrid)
+    init_checkpoint: str = ""  # start from these weights (hybrid: a posecnn checkpoint); empty = from scratch
+    freeze_pose_net: bool = False  # keep the Pose-CNN fixed (hybrid: true, paper section 5.1)
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Adam (paper section 5: lr 1e-4, betas 0.9 / 0.999)."""
+
+    lr: float = 1e-4  # learning rate
+    betas: tuple[float, ...] = (0.9, 0.999)  # Adam beta1, beta2
+    weight_decay: float = 0.0  # L2 penalty (paper: none)
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """How long, how often, how reproducibly."""
+
+    batch_size: int = 1  # triplets per process and step (paper: 1; batches above 1 work)
+    epochs: int = 10  # passes over the data (paper: results at the 10th epoch)
+    steps: int = 0  # if > 0, stop after this many steps instead of epochs
+    log_every: int = 1  # steps between CSV / TensorBoard rows
+    checkpoint_every: int = 1000  # steps between checkpoints (and one at the end)
+    keep_checkpoints: int = 3  # newest step checkpoints kept on disk
+    validate_every: int = 0  # steps between validations (0 = only at the end; needs data.val_sequence)
+    seed: int = 0  # seeds python, numpy, torch and the data order
+    deterministic: bool = False  # torch.use_deterministic_algorithms (bit-exact reruns and resumes on CPU)
+    device: str = "auto"  # auto (cuda if available) | cpu | cuda
+    threads: int = 0  # torch CPU threads (0 = torch's default); 1 avoids OpenMP spinning on a shared CPU
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """Stops a run that has gone wrong, with a message that says how."""
+
+    collapse_inv_depth: float = 0.02  # depth collapse: mean raw inverse depth below this ...
+    collapse_patience: int = 200  # ... for this many consecutive steps stops the run (paper Fig. 3)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything one training run needs; saved beside its outputs and inside every checkpoint."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    guards: GuardConfig = field(default_factory=GuardConfig)
+
+
+def load_train_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None,
+                      *, base: dict | None = None) -> TrainConfig:
+    """``TrainConfig`` from a YAML file (or a plain dict ``base``, e.g. a checkpoint's config) and overrides.
+
+    Invalid values that the sections check themselves (e.g. ``loss.normalization``) become
+    :class:`ConfigError` too.
+    """
+    try:
+        if base is None:
+            return load_config(TrainConfig, path, overrides)
+        with tempfile.TemporaryDirectory() as tmp:
+            file = Path(tmp) / "config.yaml"
+            file.write_text(yaml.safe_dump(base))
+            return load_config(TrainConfig, file, overrides)
+    except (ValueError, TypeError) as exc:
+        where = f"{path}: " if path else ""
+        raise ConfigError(f"{where}{exc}") from None

@@ -1,0 +1,151 @@
+"""Differentiable direct visual odometry (DDVO, paper section 3), batched.
+
+Inverse-compositional Gauss-Newton on a coarse-to-fine pyramid with a fixed number of
+iterations per level, so the whole solve is one differentiable torch graph: the gradient of a
+loss on the returned pose reaches the reference inverse depth through the Jacobian, the 6x6
+normal equations and the warps (paper eq. 8). Same conventions as ``vo/dvo.py``: the estimate
+is ``T_src_ref`` (reference points to source points), twists are ``(omega, v)``, pixel centres
+at integer coordinates.
+
+Per level, with the reference image ``I``, its inverse depth ``d`` and the source image ``I'``:
+
+1. ``J`` = image gradient of ``I`` times the warp derivative ``dW(x; exp(delta), d)/d delta`` at
+   ``delta = 0`` (paper eq. 12), computed once per level; ``H = J^T J`` over all pixels.
+2. Warp ``I'`` by the current ``T_src_ref`` (bilinear ``grid_sample``) and mask out-of-view
+   pixels: ``r = M (I'(W(x; T)) - I(x))``.
+3. ``delta = H^-1 J^T r`` (paper eq. 13, the pseudo-inverse applied through ``torch.linalg.solve``
+   of the normal equations).
+4. ``T_src_ref <- T_src_ref exp(-delta)``, i.e. ``T_ref_src <- exp(delta) T_ref_src``: the
+   left-multiplicative update of eq. 14 applied to the reference-from-source pose, which is the
+   exact inverse-compositional step for a Jacobian taken at the reference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from training.geometry import (
+    intrinsics_pyramid,
+    inverse_warp,
+    normalized_pixel_rays,
+    pyramid,
+    se3_exp,
+)
+
+
+@dataclass(frozen=True)
+class DdvoTorchConfig:
+    """Settings of the differentiable DVO."""
+
+    levels: int = 5  # pyramid levels, coarse to fine (paper: 5 from identity, 1 in the hybrid)
+    iterations: int = 10  # Gauss-Newton iterations per level (fixed: no data-dependent stopping)
+    damping: float = 1e-6  # Tikhonov term on J^T J relative to its mean diagonal (keeps textureless images solvable)
+    min_level_size: int = 8  # coarser levels whose smaller side would fall below this are not used (as vo/dvo.py)
+
+
+def usable_levels(height: int, width: int, config: DdvoTorchConfig) -> int:
+    """Pyramid levels used for an image of (height, width): at most ``config.levels``, and no level
+    whose smaller side is below ``config.min_level_size`` (the finest level is always used)."""
+    levels, h, w = 1, height, width
+    while levels < config.levels and min((h + 1) // 2, (w + 1) // 2) >= config.min_level_size:
+        h, w = (h + 1) // 2, (w + 1) // 2
+        levels += 1
+    return levels
+
+
+@dataclass(frozen=True)
+class DdvoOutput:
+    """Result of :func:`ddvo_track` for a batch of pairs."""
+
+    T_src_ref: Tensor  # (B, 4, 4) reference-to-source transforms
+    in_view_fraction: Tensor  # (B,) fraction of reference pixels in view at the last warp (no grad)
+    photometric_error: Tensor  # (B,) mean |r| over in-view pixels and channels at the last warp (no grad)
+
+
+def image_gradients(image: Tensor) -> tuple[Tensor, Tensor]:
+    """Central differences ``dI/du``, ``dI/dv`` (B, C, H, W) in intensity per pixel.
+
+    Zero on the 1-pixel image border (where no central difference exists), so border pixels take
+    no part in the solve, as in ``vo/dvo.py``.
+    """
+    gu = F.pad(0.5 * (image[..., 1:-1, 2:] - image[..., 1:-1, :-2]), (1, 1, 1, 1))
+    gv = F.pad(0.5 * (image[..., 2:, 1:-1] - image[..., :-2, 1:-1]), (1, 1, 1, 1))
+    return gu, gv
+
+
+def warp_jacobian(image: Tensor, inv_depth: Tensor, K: Tensor) -> Tensor:
+    """Steepest-descent images ``J`` (B, C * H * W, 6) of the reference (paper eq. 12).
+
+    Row of pixel ``x = (x, y)`` (normalised coordinates), inverse depth ``rho`` and channel ``c``:
+    ``fx dI/du [-xy, 1+x^2, -y, rho, 0, -rho x] + fy dI/dv [-(1+y^2), xy, x, 0, rho, -rho y]``,
+    the derivative of ``I(<exp(delta) X>)`` at ``delta = 0`` with columns ``(omega, v)``.
+    """
+    B, C, H, W = image.shape
+    rays = normalized_pixel_rays(K, H, W)
+    x, y = rays[:, 0], rays[:, 1]
+    rho = inv_depth.reshape(B, H * W)
+    zero = torch.zeros_like(x)
+    jx = torch.stack([-x * y, 1.0 + x * x, -y, rho, zero, -rho * x], dim=-1)
+    jy = torch.stack([-(1.0 + y * y), x * y, x, zero, rho, -rho * y], dim=-1)
+    gu, gv = image_gradients(image)
+    gx = (gu * K[:, 0, 0, None, None, None]).reshape(B, C, H * W, 1)
+    gy = (gv * K[:, 1, 1, None, None, None]).reshape(B, C, H * W, 1)
+    return (gx * jx[:, None] + gy * jy[:, None]).reshape(B, C * H * W, 6)
+
+
+def _normal_matrix(J: Tensor, damping: float) -> Tensor:
+    """``J^T J`` (B, 6, 6) in float64 (solved in double precision whatever the training dtype)."""
+    H = (J.transpose(1, 2) @ J).double()
+    scale = H.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(torch.finfo(H.dtype).tiny)
+    eye = torch.eye(6, dtype=H.dtype, device=H.device)
+    return H + (damping * scale)[:, None, None] * eye
+
+
+def ddvo_track(ref_image: Tensor, ref_inv_depth: Tensor, src_image: Tensor, K: Tensor,
+               config: DdvoTorchConfig = DdvoTorchConfig(), T_init: Tensor | None = None) -> DdvoOutput:
+    """Estimate ``T_src_ref`` for a batch of (reference, source) pairs by DDVO.
+
+    Args:
+        ref_image: (B, C, H, W) reference images (any fixed intensity scale; RGB or gray).
+        ref_inv_depth: (B, 1, H, W) reference inverse depth (> 0, e.g. normalised by eq. 7);
+            gradients flow back to it.
+        src_image: (B, C, H, W) source images, same scale as ``ref_image``.
+        K: (B, 3, 3) intrinsics in pixels at (H, W).
+        config: levels (fewer for small images, see :func:`usable_levels`), iterations per
+            level, damping.
+        T_init: (B, 4, 4) initial ``T_src_ref`` (e.g. from the Pose-CNN); identity if None.
+
+    Returns:
+        :class:`DdvoOutput` with ``T_src_ref`` (B, 4, 4).
+    """
+    B = ref_image.shape[0]
+    if T_init is None:
+        T = torch.eye(4, dtype=ref_image.dtype, device=ref_image.device).expand(B, 4, 4)
+    else:
+        T = T_init
+    levels = usable_levels(ref_image.shape[-2], ref_image.shape[-1], config)
+    refs = pyramid(ref_image, levels)
+    depths = pyramid(ref_inv_depth, levels)
+    srcs = pyramid(src_image, levels)
+    Ks = intrinsics_pyramid(K, levels)
+    for level in reversed(range(levels)):
+        I_ref, d, I_src, K_l = refs[level], depths[level], srcs[level], Ks[level]
+        J = warp_jacobian(I_ref, d, K_l)
+        H = _normal_matrix(J, config.damping)
+        for _ in range(config.iterations):
+            warped, mask = inverse_warp(I_src, d, T, K_l)
+            r = ((warped - I_ref) * mask).reshape(B, -1, 1)
+            g = (J.transpose(1, 2) @ r).double()
+            delta = torch.linalg.solve(H, g)[..., 0].to(T.dtype)
+            T = T @ se3_exp(-delta)
+    with torch.no_grad():
+        warped, mask = inverse_warp(srcs[0], depths[0], T, Ks[0])
+        C = ref_image.shape[1]
+        count = mask.flatten(1).sum(1)
+        error = ((warped - refs[0]).abs() * mask).flatten(1).sum(1) / (count * C).clamp_min(1.0)
+        fraction = count / mask[0].numel()
+    return DdvoOutput(T_src_ref=T, in_view_fraction=fraction, photometric_error=error)

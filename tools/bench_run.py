@@ -1,0 +1,145 @@
+"""Benchmark: ``vo-run``'s pipeline end to end at 416x128 on a synthetic sequence.
+
+Measures, each in a fresh child process (so peak memory is per run):
+
+- frames/s and seconds per stage (read, depth, tracking, graph) with ``--depth gt`` (everything
+  but the network; goal: at least 30 frames/s), with and without pose-graph smoothing;
+- the same with an ONNX depth model (``--model PATH``; by default an UNTRAINED tiny network
+  exported with torch, so its depth is meaningless and only its cost counts);
+- peak memory for a short and a long run (default 100 vs 1000 frames, ``--depth gt``): peak
+  resident set size (``resource.getrusage``) and the Python heap peak (``tracemalloc``, in a
+  separate run because it slows allocation down). It must not grow with the sequence length.
+
+The sequence is rendered once into the cache (``--cache``, default vo.data.synth.default_cache_dir());
+1000 frames take a few minutes on two cores. Results go to stdout and ``--json``.
+
+    .venv/bin/python tools/bench_run.py [--short 100] [--long 1000] [--model PATH] [--threads N] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))
+
+SEQ = "00"
+
+
+def child(args: argparse.Namespace) -> None:
+    """One measured run; prints a JSON line."""
+    import tracemalloc
+
+    if args.tracemalloc:
+        tracemalloc.start()
+    from vo.config import load_config
+    from vo.data.kitti import KittiOdometrySequence
+    from vo.depth import make_depth_source
+    from vo.pipeline import run_pipeline
+    from vo.run_config import RunConfig
+
+    overrides = [f"max_frames={args.frames}", f"threads={args.threads}", f"graph.enabled={args.graph}"]
+    config = load_config(RunConfig, None, overrides)
+    depth = make_depth_source(args.depth, threads=args.threads)
+    source = KittiOdometrySequence(args.cache, SEQ, camera=2, with_depth=depth.needs_gt_depth)
+    start = time.perf_counter()
+    result = run_pipeline(source, depth, config, progress=False)
+    wall = time.perf_counter() - start
+    out = {
+        "depth": args.depth, "graph": args.graph, "frames": len(result.frames), "fps": result.fps, "wall_s": wall,
+        "ms_per_frame": {k: 1000 * v / len(result.frames) for k, v in result.timings_s.items()},
+        "keyframes": int(sum(f.is_keyframe for f in result.frames)),
+        "dvo_failures": int(sum(not f.dvo_ok for f in result.frames)),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    if args.tracemalloc:
+        out["python_heap_peak_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
+    if result.gt is not None and args.depth == "gt":
+        from vo.eval import evaluate_trajectory
+
+        out["ate_sim3_m"] = evaluate_trajectory(result.gt, result.est).to_dict()["ate_rmse_m[sim3]"]
+        out["path_m"] = result.gt.path_length()
+    print(json.dumps(out))
+
+
+def measure(cache: Path, depth: str, frames: int, threads: int, graph: bool = True, tracemalloc: bool = False) -> dict:
+    cmd = [sys.executable, __file__, "--child", "--cache", str(cache), "--depth", depth, "--frames", str(frames),
+           "--threads", str(threads), "--graph", str(graph).lower()]
+    if tracemalloc:
+        cmd.append("--tracemalloc")
+    env = dict(os.environ, ATEN_CPU_CAPABILITY=os.environ.get("ATEN_CPU_CAPABILITY", "avx2"))
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+    if done.returncode != 0:
+        return {"depth": depth, "frames": frames, "error": done.stderr.strip().splitlines()[-1:]}
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _row(r: dict) -> str:
+    if "error" in r:
+        return f"{r['depth']:>12} {r['frames']:>6}  failed: {r['error']}"
+    ms = r["ms_per_frame"]
+    stages = "  ".join(f"{k} {ms.get(k, 0):6.2f}" for k in ("read", "depth", "tracking", "graph"))
+    extra = f"  ATE[sim3] {r['ate_sim3_m']:.3f} m / {r['path_m']:.0f} m" if "ate_sim3_m" in r else ""
+    heap = f"  py-heap {r['python_heap_peak_mb']:.0f} MB" if "python_heap_peak_mb" in r else ""
+    return (f"{Path(r['depth']).name:>12} graph={r['graph']!s:5} {r['frames']:>5} fr  {r['fps']:6.1f} fr/s  "
+            f"ms/frame: {stages}  peak RSS {r['peak_rss_mb']:.0f} MB{heap}{extra}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--short", type=int, default=100, help="frames of the short run (default 100)")
+    parser.add_argument("--long", type=int, default=1000, help="frames of the long run and the render (default 1000)")
+    parser.add_argument("--model", type=Path, help="ONNX depth model (default: an untrained tiny one, needs torch)")
+    parser.add_argument("--threads", type=int, default=0, help="threads for OpenCV/onnxruntime (0: library default)")
+    parser.add_argument("--cache", type=Path, help="synthetic cache root (default vo.data.synth.default_cache_dir())")
+    parser.add_argument("--json", type=Path, help="also write the results here")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--depth", default="gt", help=argparse.SUPPRESS)
+    parser.add_argument("--frames", type=int, default=100, help=argparse.SUPPRESS)
+    parser.add_argument("--graph", default="true", help=argparse.SUPPRESS)
+    parser.add_argument("--tracemalloc", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        child(args)
+        return
+    from vo.data.synth import default_cache_dir, ensure_sequence
+
+    cache = args.cache or default_cache_dir() / "bench_run"
+    ensure_sequence(cache, SEQ, frames=args.long)
+    model = args.model
+    if model is None:
+        from onnx_tiny import export_tiny_depth_model
+
+        model = export_tiny_depth_model(Path(tempfile.mkdtemp(prefix="bench-run-")) / "tiny_untrained.onnx")
+    runs = [
+        measure(cache, "gt", args.short, args.threads),
+        measure(cache, "gt", args.short, args.threads, graph=False),
+        measure(cache, str(model), args.short, args.threads),
+        measure(cache, "gt", args.long, args.threads),
+        measure(cache, "gt", args.short, args.threads, tracemalloc=True),
+        measure(cache, "gt", args.long, args.threads, tracemalloc=True),
+    ]
+    print(f"vo-run pipeline at 416x128, synthetic sequence {SEQ}, threads={args.threads or 'default'}, "
+          f"{os.cpu_count()} CPUs")
+    for r in runs:
+        print(_row(r))
+    short, long_ = runs[4], runs[5]
+    if "error" not in short and "error" not in long_:
+        print(f"memory {args.short} -> {args.long} frames: peak RSS {short['peak_rss_mb']:.0f} -> "
+              f"{long_['peak_rss_mb']:.0f} MB, Python heap peak {short['python_heap_peak_mb']:.1f} -> "
+              f"{long_['python_heap_peak_mb']:.1f} MB")
+    if args.json:
+        args.json.write_text(json.dumps({"runs": runs, "model": str(model)}, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,65 @@
+# Defaults of vo-run (vo/run_config.py RunConfig). Override with --config FILE (a YAML file with
+# any subset of these keys) and key=value arguments, e.g. graph.enabled=false tracking.dvo.levels=4.
+# Unknown keys are refused. Command-line options (--depth, --rerun, --max-frames, --camera-height,
+# --threads) set the matching keys and win over both.
+
+width: 416  # working width in pixels for DVO (frames are resized, intrinsics follow).
+height: 128  # working height; with ``keep_aspect`` it is derived from the source's aspect instead.
+keep_aspect: true  # derive the height from the width and the source's aspect ratio, rounded to a multiple of ``size_multiple``.
+size_multiple: 16  # the working height is a multiple of this (keeps the DVO pyramid exact).
+threads: 0  # CPU threads for OpenCV and onnxruntime; 0 lets each library choose.
+max_frames: 0  # process at most this many frames; 0 means all.
+depth:  # the depth source.
+  source: auto  # ``auto`` (``gt`` on synthetic sequences, ``model`` elsewhere), ``model``, ``gt``, ``stereo`` or a path to an ``.onnx`` file; the ``--depth`` option sets it.
+  native_resolution: false  # run the depth source on the source's full-size frame (then resize the depth to the working size) instead of on the working-size frame.
+  stereo:  # SGBM settings for ``stereo``.
+    max_disparity_fraction: 0.1  # disparity search range as a fraction of the image width (rounded up to a multiple of 16); 0.1 reaches about 2.7 m at KITTI's 0.54 m baseline.
+    block_size: 0  # matching window (odd); 0 picks ``max(3, width / 250)`` rounded to odd.
+    uniqueness_ratio: 10  # percent by which the best match must beat the second best.
+    lr_max_diff: 1  # largest left-right disparity disagreement in pixels; pixels beyond it are invalid.
+    speckle_window: 100  # largest blob (pixels) of disparity outliers removed; 0 disables the filter.
+    speckle_range: 2  # disparity variation (pixels) allowed inside a connected blob.
+    min_disparity_px: 1.0  # disparities below this (far points, unreliable depth) are invalid.
+tracking:  # keyframes, motion model, scale (``vo.tracking.TrackingConfig``).
+  dvo:  # solver settings.
+    levels: 5  # pyramid levels (5 at 416x128 goes down to 26x8); fewer are used if the image is too small for them (a level needs at least ``min_level_size`` pixels per side).
+    max_iterations: 30  # Gauss-Newton iterations per level (at most).
+    convergence: 1e-05  # a level stops when the update is below this, measured as ``max(|omega|, |v| * mean inverse depth)`` (radians; ``|v| / depth`` is the parallax angle the translation step causes, so the test is independent of the depth unit).
+    huber_delta: 10.0  # Huber threshold on the residual in intensity units (0..255); <= 0 means plain least squares.
+    min_in_view: 0.3  # the fraction of the used reference pixels that must land inside the current image (at the finest level) for a successful result; coarser levels below it are skipped.
+    pixel_fraction: 0.5  # fraction of the valid reference pixels used per level, those with the largest gradient magnitude (1.0 = every valid pixel with a non-zero gradient).
+    min_pixels: 50  # a level with fewer usable pixels is skipped; if the finest level has fewer, the result is a failure.
+    min_level_size: 8  # smallest image side (pixels) of a pyramid level.
+    max_condition: 10000000000.0  # a weighted Hessian with a larger condition number is treated as singular.
+    max_photometric_error: 35.0  # a final mean absolute residual above this (intensity units) is a failure: aligned natural images stay well below it, misaligned ones reach 40-60.
+  keyframe_min_in_view: 0.7  # new keyframe when the in-view fraction against the keyframe drops below this.
+  keyframe_translation: 0.1  # new keyframe when the translation from the keyframe exceeds this fraction of the keyframe's median depth.
+  keyframe_rotation_deg: 5.0  # new keyframe when the rotation from the keyframe exceeds this.
+  extra_keyframes: 1  # how many older keyframes each frame is also tracked against; each success is one more graph measurement (redundancy for smoothing). Costs one DVO solve per frame and older keyframe.
+  lost_after: 2  # consecutive DVO failures after which the current frame becomes a keyframe at its motion-model pose.
+  motion_information: 1.0  # information (per twist component, isotropic, before the graph's ``information_scale``) of the motion-model measurement that links a failed frame to the previous one in the graph: weak, it only keeps the graph determined.
+  camera_height: null  # camera height above the ground in metres; when set, every keyframe's depth is scaled to metres with the ground plane (falling back to keyframe alignment where no plane is found).
+  scale_min_pixels: 100  # fewest co-visible pixels for a keyframe scale alignment; with fewer the previous keyframe's factor is reused.
+  map_stride: 8  # pixel subsampling of the keyframe points kept for the map / viewer.
+graph:  # pose-graph smoothing (``vo.graph.GraphConfig``).
+  enabled: true  # False turns the graph into a pass-through (estimates = initial guesses).
+  robust_kernel: huber  # "huber", "cauchy" or "none" (plain Gaussian).
+  robust_threshold: 1.345  # kernel parameter on the whitened error (units of sigma).
+  information_scale: 0.001  # factor on every measurement's information. DVO treats pixels as independent, which makes its information far too confident in absolute terms; the factor brings whitened errors of good measurements to O(1), so that the robust threshold means what it says. Only the ratio between measurements matters otherwise.
+  prior_sigma: 1e-06  # standard deviation (rad and pose units) of the prior on the first pose.
+  relinearize_threshold: 0.01  # iSAM2 relinearisation settings.
+  relinearize_skip: 1  # iSAM2 relinearisation settings.
+  batch_max_iterations: 100  # Levenberg-Marquardt iterations of the final :meth:`PoseGraph.optimize`.
+rerun:  # the Rerun view.
+  mode: "off"  # ``off``, ``save`` (write an .rrd, headless) or ``live`` (spawn or connect to a viewer).
+  path: ""  # the .rrd file for ``save``; empty means ``OUT/NN.rrd``.
+  url: ""  # for ``live``, a viewer's gRPC URL to connect to; empty spawns a new viewer.
+  memory_limit: 25%  # the spawned viewer's memory limit (``"2GB"``, ``"25%"``).
+  jpeg_quality: 80  # 1..100, quality of the logged images.
+  depth_every: 1  # log the depth image every this many frames.
+  trajectory_every: 5  # re-log the estimated trajectory every this many frames.
+  map_every: 10  # log the keyframe map every this many keyframes.
+map:  # the keyframe point map.
+  enabled: true  # collect keyframe points and write ``map.ply``.
+  voxel_size: 0.0  # voxel edge for downsampling in world units; 0 picks 1% of the first frame's median depth (so relative-scale depth works too). Points per keyframe are set by ``tracking.map_stride``.
+  max_points: 200000  # cap of the map; when passed, the voxel size doubles and the map is re-downsampled.

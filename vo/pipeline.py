@@ -1,0 +1,441 @@
+"""The run-time pipeline: frame source -> depth -> tracking -> pose graph, with per-stage timings.
+
+Frames are streamed (one in memory at a time); what is kept per frame is a pose and a few
+numbers, and the keyframe map is capped, so memory does not grow with the sequence length
+beyond those. Ctrl-C stops cleanly between frames: the frames tracked so far are optimised and
+returned with ``interrupted=True`` (a second Ctrl-C aborts at once).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import shutil
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from vo.config import config_to_dict, environment, git_revision
+from vo.data.frame import Frame, resize_frame
+from vo.data.images import to_gray
+from vo.data.kitti import KittiOdometrySequence
+from vo.data.video import VideoSequence
+from vo.depth import make_depth_source
+from vo.depth.base import DepthSource
+from vo.errors import ConfigError, DataError
+from vo.eval import TrajectoryEvaluation, evaluate_trajectory
+from vo.geometry import resize_intrinsics, se3_inverse
+from vo.graph import PoseGraph
+from vo.keyframe_map import KeyframeMap
+from vo.outputs import StagedOutputDir, write_json, write_map_ply, write_trajectories
+from vo.run_config import RunConfig
+from vo.tracking import TrackedFrame, Tracker
+from vo.trajectory_io import Trajectory
+
+log = logging.getLogger(__name__)
+
+STAGES = ("read", "depth", "tracking", "graph", "viz", "output")
+
+
+class FrameSource(Protocol):
+    """What the pipeline reads: KITTI sequences, synthetic sequences and videos all fit."""
+
+    native_size: tuple[int, int]
+    gt: Trajectory | None
+
+    def __len__(self) -> int: ...
+
+    def __iter__(self) -> Iterator[Frame]: ...
+
+
+class FrameObserver(Protocol):
+    """Receives every tracked frame (the Rerun viewer implements it)."""
+
+    def log_ground_truth(self, positions_xyz: np.ndarray) -> None: ...
+
+    def log_frame(self, tracked: TrackedFrame, image: np.ndarray, depth: np.ndarray, fps: float) -> None: ...
+
+    def wants_map(self, is_keyframe: bool) -> bool: ...
+
+    def log_map(self, points_xyz: np.ndarray, colors: np.ndarray) -> None: ...
+
+    def log_final(self, positions_xyz: np.ndarray) -> None: ...
+
+
+class StageTimer:
+    """Wall-clock seconds per stage; time in a nested stage is charged to it, not to the outer one."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = dict.fromkeys(STAGES, 0.0)
+        self._nested: list[float] = []
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        start = time.perf_counter()
+        self._nested.append(0.0)
+        try:
+            yield
+        finally:
+            elapsed = time.perf_counter() - start
+            inner = self._nested.pop()
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + elapsed - inner
+            if self._nested:
+                self._nested[-1] += elapsed
+
+
+class _TimedGraph:
+    """A :class:`PoseGraph` whose method calls are charged to the ``graph`` stage."""
+
+    def __init__(self, graph: PoseGraph, timer: StageTimer) -> None:
+        self._graph = graph
+        self._timer = timer
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._graph, name)
+        if not callable(attr):
+            return attr
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            with self._timer("graph"):
+                return attr(*args, **kwargs)
+
+        return timed
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What a run produced.
+
+    Attributes:
+        frames: the tracker's record of every processed frame, in order.
+        est: final (smoothed) trajectory, first pose the identity.
+        raw: the tracking result before the final pose-graph optimisation, same frames.
+        gt: ground truth of the same frames re-expressed so its first pose is the identity, or None.
+        timings_s: seconds per stage (``read``, ``depth``, ``tracking``, ``graph``, ``viz``) and ``total``.
+        fps: processed frames per second over the whole loop.
+        interrupted: the run was stopped by Ctrl-C.
+        working_size: (width, height) tracking ran at.
+        K: intrinsics at the working size.
+        depth_metric: whether the depth source gave metres.
+        map: the keyframe map placed with the final poses, or None when disabled.
+    """
+
+    frames: list[TrackedFrame]
+    est: Trajectory
+    raw: Trajectory
+    gt: Trajectory | None
+    timings_s: dict[str, float]
+    fps: float
+    interrupted: bool
+    working_size: tuple[int, int]
+    K: np.ndarray
+    depth_metric: bool | None
+    map: KeyframeMap | None
+
+
+class _StopFlag:
+    """Set by the first Ctrl-C (SIGINT) while installed; a second one raises KeyboardInterrupt."""
+
+    def __init__(self) -> None:
+        self.stop = False
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.stop:
+            raise KeyboardInterrupt
+        self.stop = True
+        log.warning("Ctrl-C: finishing after this frame (press again to abort)")
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[_StopFlag]:
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        previous = signal.signal(signal.SIGINT, self._handle)
+        try:
+            yield self
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+
+def _trajectory(poses: list[np.ndarray], frames: list[TrackedFrame]) -> Trajectory:
+    """Poses re-expressed relative to the first one (``T_world_cam[0] = I``)."""
+    T = np.stack(poses)
+    T = se3_inverse(T[0])[None] @ T
+    return Trajectory(T, np.array([f.timestamp for f in frames]), np.array([f.index for f in frames], dtype=np.int64))
+
+
+def run_pipeline(
+    source: FrameSource,
+    depth_source: DepthSource,
+    config: RunConfig,
+    *,
+    observer: FrameObserver | None = None,
+    progress: bool = True,
+) -> RunResult:
+    """Track every frame of ``source`` (at most ``config.max_frames``) and optimise the pose graph.
+
+    Frames are resized to ``config.working_size(source.native_size)`` (intrinsics follow); the
+    depth source sees the working-size frame, or the native one with ``depth.native_resolution``.
+    """
+    timer = StageTimer()
+    size = config.working_size(source.native_size)
+    limit = config.max_frames or None
+    total = len(source) if limit is None else min(limit, len(source)) if len(source) else limit
+    kmap: KeyframeMap | None = None
+    tracker: Tracker | None = None
+    K_work: np.ndarray | None = None
+    frames: list[TrackedFrame] = []
+    gt_poses: list[np.ndarray | None] = []
+    depth_metric: bool | None = None
+    interrupted = False
+    frames_iter = iter(source)
+    bar = tqdm(total=total or None, unit="frame", disable=not progress, dynamic_ncols=True)
+    start = time.perf_counter()
+    with _StopFlag().installed() as flag, bar:
+        while limit is None or len(frames) < limit:
+            if flag.stop:
+                interrupted = True
+                break
+            with timer("read"):
+                frame = next(frames_iter, None)
+                if frame is None:
+                    break
+                work = resize_frame(frame, size)
+                gray = to_gray(work.image)
+            with timer("depth"):
+                depth = depth_source.predict(frame if config.depth.native_resolution else work).resized(size)
+            if tracker is None:
+                K_work = work.K
+                graph = PoseGraph(config.graph) if config.graph.enabled else None
+                tracker = Tracker(K_work, config.tracking, None if graph is None else _TimedGraph(graph, timer))
+                depth_metric = depth.metric
+                voxel = _map_voxel_size(config, depth.depth)
+                if config.map.enabled and observer is not None:
+                    kmap = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
+                if observer is not None and source.gt is not None:
+                    _log_gt(observer, source.gt, limit)
+            with timer("tracking"):
+                tracked = tracker.track(work.index, work.timestamp, gray, depth.depth,
+                                        colour=work.image if work.image.ndim == 3 else None)
+            frames.append(tracked)
+            gt_poses.append(frame.T_world_cam_gt)
+            fps = len(frames) / max(time.perf_counter() - start, 1e-9)
+            if observer is not None and kmap is not None and tracked.is_keyframe:
+                with timer("viz"):
+                    kmap.add(*tracker.keyframe_points(last=1))
+            if observer is not None:
+                with timer("viz"):
+                    observer.log_frame(tracked, work.image, depth.depth, fps)
+                    if kmap is not None and observer.wants_map(tracked.is_keyframe):
+                        observer.log_map(*kmap.points())
+            bar.update(1)
+            if len(frames) % 10 == 0:
+                bar.set_postfix(fps=f"{fps:.1f}", kf=sum(f.is_keyframe for f in frames[-10:]))
+    loop_s = time.perf_counter() - start
+    if tracker is None:
+        raise DataError("the source yielded no frames")
+    with timer("graph"):
+        final = tracker.finish()
+    final_map = None
+    if config.map.enabled:
+        final_map = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
+        final_map.add(*tracker.keyframe_points(final))
+    est = _trajectory([final[f.index] for f in frames], frames)
+    raw = _trajectory([f.T_world_cam for f in frames], frames)
+    gt = None
+    if all(T is not None for T in gt_poses):
+        gt = _trajectory(gt_poses, frames)
+    if observer is not None:
+        with timer("viz"):
+            observer.log_final(est.positions_xyz)
+    timings = dict(timer.seconds)
+    timings["total"] = time.perf_counter() - start
+    return RunResult(
+        frames=frames, est=est, raw=raw, gt=gt, timings_s=timings, fps=len(frames) / max(loop_s, 1e-9),
+        interrupted=interrupted, working_size=size, K=K_work, depth_metric=depth_metric, map=final_map,
+    )
+
+
+def _map_voxel_size(config: RunConfig, first_depth: np.ndarray) -> float:
+    """``map.voxel_size``, or 1% of the first frame's median depth (the trajectory's unit)."""
+    if config.map.voxel_size > 0:
+        return config.map.voxel_size
+    valid = first_depth[first_depth > 0]
+    return 0.01 * float(np.median(valid)) if valid.size else 0.01
+
+
+def _log_gt(observer: FrameObserver, gt: Trajectory, limit: int | None) -> None:
+    T = gt.T_world_cam[: limit or len(gt)]
+    T = se3_inverse(T[0])[None] @ T
+    observer.log_ground_truth(T[:, :3, 3])
+
+
+@dataclass(frozen=True)
+class RunRequest:
+    """Which frames to run on and where the results go (the command line, parsed).
+
+    Attributes:
+        dataset: ``kitti``, ``synthetic`` or ``video``.
+        seq: sequence id (``kitti``, ``synthetic``).
+        root: KITTI odometry root; for ``synthetic`` the cache root (None: the default cache).
+        camera: KITTI camera 0..3.
+        video: a video file or an image folder (``video``).
+        calib: its ``fx fy cx cy`` file (``video``).
+        out: the run folder.
+        rerun_file: where ``rerun.mode=save`` writes (None: ``OUT/NN.rrd`` or ``rerun.path``).
+        synthetic_frames: length of a synthetic sequence rendered on first use.
+        progress: show a progress bar.
+    """
+
+    dataset: str
+    out: Path
+    seq: str | None = None
+    root: Path | None = None
+    camera: int = 2
+    video: Path | None = None
+    calib: Path | None = None
+    rerun_file: Path | None = None
+    synthetic_frames: int = 200
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """A finished run: where its files are, what it computed, and the evaluation (or None)."""
+
+    out: Path
+    name: str
+    result: RunResult
+    evaluation: TrajectoryEvaluation | None
+    run_info: dict[str, Any]
+
+
+DATASETS = ("kitti", "synthetic", "video")
+
+
+def resolve_depth_spec(dataset: str, spec: str) -> str:
+    """``auto`` becomes ``gt`` on synthetic sequences (they have exact depth) and ``model`` elsewhere."""
+    if spec != "auto":
+        return spec
+    return "gt" if dataset == "synthetic" else "model"
+
+
+def open_frame_source(request: RunRequest, depth_source: DepthSource, config: RunConfig) -> tuple[FrameSource, str]:
+    """The frame source of ``request`` and the run's name (``NN`` or the video's stem).
+
+    Synthetic sequences are rendered on first use into the cache (``request.synthetic_frames``
+    frames at the configured working size) and read back like KITTI.
+    """
+    if request.dataset not in DATASETS:
+        raise ConfigError(f"unknown dataset {request.dataset!r}: use {', '.join(DATASETS)}")
+    if request.dataset == "video":
+        if request.video is None or request.calib is None:
+            raise ConfigError("--video needs --calib FILE (one line 'fx fy cx cy')")
+        if depth_source.needs_gt_depth or depth_source.needs_stereo:
+            raise ConfigError(f"--depth {depth_source.name} needs ground truth or a stereo pair; a video has "
+                              "neither (use --depth model or --depth PATH.onnx)")
+        source = VideoSequence(request.video, request.calib)
+        return source, request.video.stem
+    if request.seq is None:
+        raise ConfigError("--seq is required (e.g. --seq 09)")
+    root = request.root
+    if request.dataset == "synthetic":
+        from vo.data.synth import default_cache_dir, ensure_sequence
+
+        root = root or default_cache_dir()
+        log.info("synthetic sequence %s in %s (rendered on first use)", request.seq, root)
+        ensure_sequence(root, request.seq, frames=request.synthetic_frames, width=config.width,
+                        height=config.height, progress=request.progress)
+    elif root is None:
+        raise ConfigError("no KITTI root: pass --root DIR or set $KITTI_ROOT (the folder holding sequences/ and poses/)")
+    source = KittiOdometrySequence(root, request.seq, camera=request.camera,
+                                   with_right=depth_source.needs_stereo, with_depth=depth_source.needs_gt_depth)
+    return source, source.seq
+
+
+def run_to_folder(request: RunRequest, config: RunConfig) -> RunSummary:
+    """Open everything (any bad input fails here, before ``out`` is touched), run, evaluate, write.
+
+    The files are staged in a hidden sibling of ``out`` and moved in at the end (a Ctrl-C run
+    included); an error on the way leaves ``out`` as it was.
+    """
+    spec = resolve_depth_spec(request.dataset, config.depth.source)
+    if config.threads:
+        cv2.setNumThreads(config.threads)
+    depth_source = make_depth_source(spec, threads=config.threads, stereo=config.depth.stereo)
+    source, name = open_frame_source(request, depth_source, config)
+    with StagedOutputDir(request.out) as staged:
+        viewer = None
+        rrd_name = f"{name}.rrd"
+        if config.rerun.mode != "off":
+            from vo.viz import RerunViewer
+
+            size = config.working_size(source.native_size)
+            K = resize_intrinsics(source.K, source.native_size, size)
+            viewer = RerunViewer(config.rerun, K=K, size=size, rrd_path=staged.file(rrd_name),
+                                 recording_name=f"{request.dataset} {name}")
+        try:
+            result = run_pipeline(source, depth_source, config, observer=viewer, progress=request.progress)
+        finally:
+            if viewer is not None:
+                viewer.close()
+        output_start = time.perf_counter()
+        evaluation = None
+        if result.gt is not None and len(result.frames) >= 3:
+            evaluation = evaluate_trajectory(result.gt, result.est)
+        write_trajectories(staged.path, name, result.est, result.raw, result.gt)
+        if result.map is not None and len(result.map):
+            write_map_ply(staged.file("map.ply"), result.map.point_cloud())
+        if evaluation is not None:
+            write_json(staged.file("eval.json"), evaluation.to_dict())
+        timings = dict(result.timings_s)
+        timings["output"] = time.perf_counter() - output_start
+        info = _run_info(request, name, spec, config, result, timings, evaluation)
+        write_json(staged.file("run.json"), info)
+        out = staged.commit()
+    if config.rerun.mode == "save":
+        _place_rrd(out / rrd_name, request.rerun_file or (Path(config.rerun.path) if config.rerun.path else None))
+    return RunSummary(out=out, name=name, result=result, evaluation=evaluation, run_info=info)
+
+
+def _place_rrd(written: Path, target: Path | None) -> None:
+    if target is None or target.resolve() == written.resolve():
+        return
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(written, target)
+
+
+def _run_info(request: RunRequest, name: str, spec: str, config: RunConfig, result: RunResult,
+              timings: dict[str, float], evaluation: TrajectoryEvaluation | None) -> dict[str, Any]:
+    """The ``run.json`` document (contract "Run outputs")."""
+    return {
+        "sequence": name,
+        "dataset": request.dataset,
+        "camera": request.camera if request.dataset != "video" else None,
+        "depth": spec,
+        "depth_metric": result.depth_metric,
+        "working_size": list(result.working_size),
+        "K": result.K.tolist(),
+        "config": config_to_dict(config),
+        "git_revision": git_revision(),
+        "environment": environment(),
+        "timings_s": timings,
+        "fps": result.fps,
+        "num_frames": len(result.frames),
+        "num_keyframes": int(sum(f.is_keyframe for f in result.frames)),
+        "frames": [
+            {"index": f.index, "timestamp": f.timestamp, "keyframe": f.is_keyframe, "dvo_ok": f.dvo_ok,
+             "scale": f.scale, "in_view": f.in_view_fraction, "photometric_error": f.photometric_error}
+            for f in result.frames
+        ],
+        "interrupted": result.interrupted,
+        "evaluation": None if evaluation is None else evaluation.to_dict(),
+    }

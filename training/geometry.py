@@ -88,7 +88,7 @@ def normalized_pixel_rays(K: Tensor, height: int, width: int) -> Tensor:
     return torch.stack([x, y, torch.ones_like(x)], dim=1)
 
 
-def project_inverse_depth(inv_depth: Tensor, T_src_ref: Tensor, K_ref: Tensor, K_src: Tensor | None = None,
+def project_inverse_depth(inv_depth: Tensor, T_src_ref: Tensor, K: Tensor,
                           min_z: float = 1e-6) -> tuple[Tensor, Tensor, Tensor]:
     """Pixel coordinates in the source image of every reference pixel (paper eq. 9-10).
 
@@ -98,22 +98,22 @@ def project_inverse_depth(inv_depth: Tensor, T_src_ref: Tensor, K_ref: Tensor, K
     Args:
         inv_depth: (B, 1, H, W) reference inverse depth (> 0).
         T_src_ref: (B, 4, 4) reference-to-source transforms.
-        K_ref: (B, 3, 3) intrinsics of the reference image at (H, W); ``K_src`` defaults to it.
+        K: (B, 3, 3) intrinsics at (H, W), shared by both images.
+        min_z: smallest ``z`` of ``R x~ + d t`` (``z_src * d``) counted as in front of the camera.
 
     Returns:
         ``u`` (B, H, W) and ``v`` (B, H, W) source pixel coordinates, and ``in_front`` (B, H, W)
         bool (the point lies in front of the source camera).
     """
     B, _, H, W = inv_depth.shape
-    K_src = K_ref if K_src is None else K_src
-    rays = normalized_pixel_rays(K_ref, H, W)
+    rays = normalized_pixel_rays(K, H, W)
     R, t = T_src_ref[:, :3, :3], T_src_ref[:, :3, 3:]
     p = R @ rays + inv_depth.reshape(B, 1, H * W) * t
     z = p[:, 2]
     in_front = z > min_z
     z_safe = torch.where(in_front, z, torch.ones_like(z))
-    u = K_src[:, 0, 0, None] * p[:, 0] / z_safe + K_src[:, 0, 2, None]
-    v = K_src[:, 1, 1, None] * p[:, 1] / z_safe + K_src[:, 1, 2, None]
+    u = K[:, 0, 0, None] * p[:, 0] / z_safe + K[:, 0, 2, None]
+    v = K[:, 1, 1, None] * p[:, 1] / z_safe + K[:, 1, 2, None]
     return u.reshape(B, H, W), v.reshape(B, H, W), in_front.reshape(B, H, W)
 
 

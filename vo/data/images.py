@@ -17,17 +17,23 @@ DEPTH_PNG_SCALE = 256.0
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """An 8-bit image: (H, W) for greyscale files, (H, W, 3) RGB for colour ones."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: image file not found")
-    data = np.fromfile(path, dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if image is None or _is_truncated_png(path, data):
-        raise DataError(f"{path}: unreadable or truncated image ({data.size} bytes)")
+    image = _decode(path, "image file", "image")
     if image.dtype != np.uint8:
         raise DataError(f"{path}: expected an 8-bit image, got {image.dtype}")
     if image.ndim == 3:
         code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
         image = cv2.cvtColor(image, code)
+    return image
+
+
+def _decode(path: Path, what: str, kind: str) -> np.ndarray:
+    """Decode an image file as stored (any depth, any channels), or raise naming the file."""
+    if not path.is_file():
+        raise DataError(f"{path}: {what} not found")
+    data = np.fromfile(path, dtype=np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None or _is_truncated_png(path, data):
+        raise DataError(f"{path}: unreadable or truncated {kind} ({data.size} bytes)")
     return image
 
 
@@ -41,12 +47,7 @@ def _is_truncated_png(path: Path, data: np.ndarray) -> bool:
 def read_depth_png(path: str | os.PathLike) -> np.ndarray:
     """Depth in metres (float32, 0 = no depth) from a KITTI-format uint16 PNG."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: depth file not found")
-    data = np.fromfile(path, dtype=np.uint8)
-    depth = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if depth is None or _is_truncated_png(path, data):
-        raise DataError(f"{path}: unreadable or truncated depth PNG")
+    depth = _decode(path, "depth file", "depth PNG")
     if depth.dtype != np.uint16 or depth.ndim != 2:
         raise DataError(f"{path}: depth PNG must be single-channel uint16 (metres x 256), got {depth.dtype} {depth.shape}")
     return depth.astype(np.float32) / DEPTH_PNG_SCALE

@@ -91,7 +91,44 @@ def _list_pngs(folder: Path) -> list[Path]:
     return files
 
 
-class KittiOdometrySequence:
+class _LazyFrames:
+    """Shared behaviour of the readers: length, iteration, intrinsics after the optional resize."""
+
+    image_paths: list[Path]
+    K_full: np.ndarray
+    native_size: tuple[int, int]
+    size: tuple[int, int] | None
+
+    @property
+    def K(self) -> np.ndarray:
+        """Intrinsics of the frames as yielded (after the optional resize)."""
+        return self.K_full if self.size is None else resize_intrinsics(self.K_full, self.native_size, self.size)
+
+    def __len__(self) -> int:
+        return len(self.image_paths)
+
+    def __getitem__(self, i: int) -> Frame:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        frame = self._read_frame(i)
+        if frame.size != self.native_size:
+            raise DataError(f"{self.image_paths[i]}: size {frame.size} differs from the first image's {self.native_size}")
+        return frame if self.size is None else resize_frame(frame, self.size)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def _read_frame(self, i: int) -> Frame:
+        raise NotImplementedError
+
+
+def _native_size(path: Path) -> tuple[int, int]:
+    first = read_image(path)
+    return first.shape[1], first.shape[0]
+
+
+class KittiOdometrySequence(_LazyFrames):
     """One KITTI odometry sequence for one camera; frames are read lazily on access.
 
     Args:
@@ -173,8 +210,7 @@ class KittiOdometrySequence:
             T = se3_inverse(self.T_cam0_cam) @ gt0.T_world_cam @ self.T_cam0_cam
             self.gt = Trajectory(T, self.timestamps.copy(), gt0.frame_ids)
 
-        width, height = self._native_size()
-        self.native_size = (width, height)
+        self.native_size = _native_size(self.image_paths[0])
 
     @staticmethod
     def _read_times(path: Path, n: int) -> np.ndarray:
@@ -187,21 +223,7 @@ class KittiOdometrySequence:
             raise DataError(f"{path}: {len(times)} timestamps but {n} images")
         return times
 
-    def _native_size(self) -> tuple[int, int]:
-        first = read_image(self.image_paths[0])
-        return first.shape[1], first.shape[0]
-
-    @property
-    def K(self) -> np.ndarray:
-        """Intrinsics of the frames as yielded (after the optional resize)."""
-        return self.K_full if self.size is None else resize_intrinsics(self.K_full, self.native_size, self.size)
-
-    def __len__(self) -> int:
-        return len(self.image_paths)
-
-    def __getitem__(self, i: int) -> Frame:
-        if not 0 <= i < len(self):
-            raise IndexError(i)
+    def _read_frame(self, i: int) -> Frame:
         frame = Frame(
             index=int(self.image_paths[i].stem) if self.image_paths[i].stem.isdigit() else i,
             timestamp=float(self.timestamps[i]),
@@ -212,18 +234,12 @@ class KittiOdometrySequence:
             depth=None if self.depth_paths is None else read_depth_png(self.depth_paths[i]),
             T_world_cam_gt=None if self.gt is None else self.gt.T_world_cam[i],
         )
-        if frame.size != self.native_size:
-            raise DataError(f"{self.image_paths[i]}: size {frame.size} differs from the first image's {self.native_size}")
         if frame.depth is not None and frame.depth.shape != frame.image.shape[:2]:
             raise DataError(f"{self.depth_paths[i]}: depth size differs from its image")
-        return frame if self.size is None else resize_frame(frame, self.size)
-
-    def __iter__(self) -> Iterator[Frame]:
-        for i in range(len(self)):
-            yield self[i]
+        return frame
 
 
-class KittiRawDrive:
+class KittiRawDrive(_LazyFrames):
     """One KITTI raw drive (``DATE_drive_XXXX_sync``) for one camera, read lazily."""
 
     def __init__(
@@ -253,8 +269,7 @@ class KittiRawDrive:
         else:
             log.warning("%s: no timestamps.txt, assuming %.0f Hz", image_dir, KITTI_FRAME_RATE_HZ)
             self.timestamps = np.arange(n) / KITTI_FRAME_RATE_HZ
-        first = read_image(self.image_paths[0])
-        self.native_size = (first.shape[1], first.shape[0])
+        self.native_size = _native_size(self.image_paths[0])
 
     @staticmethod
     def _read_raw_times(path: Path, n: int) -> np.ndarray:
@@ -267,19 +282,5 @@ class KittiRawDrive:
             raise DataError(f"{path}: timestamps must look like '2011-09-26 13:02:25.964389' ") from None
         return np.array([(s - stamps[0]).total_seconds() for s in stamps])
 
-    @property
-    def K(self) -> np.ndarray:
-        return self.K_full if self.size is None else resize_intrinsics(self.K_full, self.native_size, self.size)
-
-    def __len__(self) -> int:
-        return len(self.image_paths)
-
-    def __getitem__(self, i: int) -> Frame:
-        if not 0 <= i < len(self):
-            raise IndexError(i)
-        frame = Frame(index=i, timestamp=float(self.timestamps[i]), image=read_image(self.image_paths[i]), K=self.K_full)
-        return frame if self.size is None else resize_frame(frame, self.size)
-
-    def __iter__(self) -> Iterator[Frame]:
-        for i in range(len(self)):
-            yield self[i]
+    def _read_frame(self, i: int) -> Frame:
+        return Frame(index=i, timestamp=float(self.timestamps[i]), image=read_image(self.image_paths[i]), K=self.K_full)

@@ -16,7 +16,6 @@ import json
 import math
 import os
 import re
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +25,7 @@ import numpy as np
 from vo.eval import plots
 from vo.eval.evaluate import SCALE_DRIFT_WINDOW_M, TrajectoryEvaluation
 from vo.eval.runs import RunData
+from vo.trajectory_io import atomic_write_bytes
 
 #: Alignment of the trajectory figures (monocular estimates have no metric scale).
 PLOT_ALIGNMENT = "sim3"
@@ -322,23 +322,6 @@ def render_markdown(title: str, blocks: Sequence[Block], figures_dir: str) -> st
     return "\n".join(lines)
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write through a temporary file and a rename, with the umask's usual permissions (mkstemp's
-    are 0600, which would keep a report from being served or shared)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _save_evo_results(runs: Sequence[RunData], out_dir: Path) -> list[Path]:
     from evo.tools.file_interface import save_res_file  # evo.tools pulls in rosbags: only here
 
@@ -351,7 +334,7 @@ def _save_evo_results(runs: Sequence[RunData], out_dir: Path) -> list[Path]:
                 buffer = io.BytesIO()
                 save_res_file(buffer, evo_result)
                 path = out_dir / "evo" / f"{_slug(run.sequence)}_{_slug(label)}_ape_{name}.zip"
-                _atomic_write_bytes(path, buffer.getvalue())
+                atomic_write_bytes(path, buffer.getvalue())
                 paths.append(path)
     return paths
 
@@ -381,13 +364,13 @@ def write_report(runs: Sequence[RunData], out_dir: str | os.PathLike) -> ReportF
     for block in blocks:
         if isinstance(block, Image):
             path = out_dir / "figures" / block.name
-            _atomic_write_bytes(path, block.png)
+            atomic_write_bytes(path, block.png)
             figures.append(path)
     evo_paths = _save_evo_results(runs, out_dir)
     blocks.append(Paragraph(
         "evo result files (compare with: evo_res evo/*_ape_se3.zip): " + ", ".join(f"evo/{p.name}" for p in evo_paths)
     ))
     html_path, md_path = out_dir / "report.html", out_dir / "report.md"
-    _atomic_write_bytes(html_path, render_html(title, blocks).encode("utf-8"))
-    _atomic_write_bytes(md_path, render_markdown(title, blocks, "figures").encode("utf-8"))
+    atomic_write_bytes(html_path, render_html(title, blocks).encode("utf-8"))
+    atomic_write_bytes(md_path, render_markdown(title, blocks, "figures").encode("utf-8"))
     return ReportFiles(html_path, md_path, tuple(figures), tuple(evo_paths))

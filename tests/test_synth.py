@@ -21,9 +21,10 @@ from vo.trajectory_io import read_kitti
 
 #: Median absolute grey-level difference (0..255) allowed between frame t and frame t+1 (or the
 #: right image) warped into t with the ground truth, on pixels visible in both. Seen at 416x128
-#: (sequences 00, 01, 04, 09): correct 0.6-0.9 (bilinear resampling, 8-bit quantisation, mip
-#: blending); pose off by 1 degree 7.3-9.3; depth x 1.1: 1.5-2.5; stereo correct 0.35-0.4,
-#: baseline x 1.1: 1.75-2.0. The bound sits between the correct and the perturbed values.
+#: (sequences 00, 01, 04, 09, first 4 frames, SYNTH_VERSION 4): correct 0.48-0.76 (bilinear
+#: resampling, 8-bit quantisation, mip blending); pose off by 1 degree 5.6-8.3; depth x 1.1:
+#: 1.49-2.01; stereo (frames 1, 2) correct 0.28-0.4, baseline x 1.1: 1.5-2.05. The bound sits
+#: between the correct and the perturbed values.
 PHOTOMETRIC_BOUND = 1.2
 
 
@@ -158,6 +159,18 @@ def test_deterministic_and_every_sequence_differs(tmp_path: Path) -> None:
     T7 = read_kitti(tmp_path / "a/poses/07.txt").T_world_cam
     T8 = read_kitti(tmp_path / "a/poses/08.txt").T_world_cam
     assert not np.allclose(T7, T8)
+
+
+def test_frames_do_not_change_the_world(tmp_path: Path) -> None:
+    """A longer sequence of the same id starts with byte-identical frames and poses."""
+    short = ensure_sequence(tmp_path / "short", "10", frames=2, width=64, height=24, progress=False)
+    long = ensure_sequence(tmp_path / "long", "10", frames=6, width=64, height=24, progress=False)
+    for cam in ("image_2", "image_3", "depth_2"):
+        for i in range(2):
+            rel = Path("sequences/10") / cam / f"{i:06d}.png"
+            assert (short / rel).read_bytes() == (long / rel).read_bytes(), rel
+    T_short = read_kitti(short / "poses/10.txt").T_world_cam
+    np.testing.assert_array_equal(T_short, read_kitti(long / "poses/10.txt").T_world_cam[:2])
 
 
 def test_poses_file_drives_the_camera(tmp_path: Path) -> None:

@@ -268,7 +268,107 @@ def _pyramid(tile: np.ndarray, texel_m: float) -> Texture:
 
 @functools.lru_cache(maxsize=1)
 def texture_library() -> dict[int, Texture]:
-    """Every material's texture (built once per process from a fixed seed; a few seconds of CPU)."""
+    """Every material's texture (built once per process from a fixed seed; a few seconds of CPU).
+
+    The textures' atlases are views into one shared array, :func:`texture_atlas`'s ``image``.
+    """
+    return texture_atlas().textures
+
+
+@dataclass(frozen=True)
+class TextureAtlas:
+    """All material textures packed into one float32 (H, W, 3) image, for one lookup per frame.
+
+    Per material id ``m`` (rows of the tables; ``GROUND`` has no texture and a dummy row):
+    ``log2_texel[m]`` (log2 of the level-0 texel in metres), ``tile_m[m]`` (tile size, metres),
+    ``top[m]`` (last mip level), ``y0[m]`` (atlas row of the texels' top edge), and per level
+    ``l``: ``size[m, l]`` (texels per side) and ``x0[m, l]`` (atlas column of its left edge).
+    """
+
+    image: np.ndarray
+    textures: dict[int, Texture]
+    log2_texel: np.ndarray
+    tile_m: np.ndarray
+    top: np.ndarray
+    y0: np.ndarray
+    size: np.ndarray
+    x0: np.ndarray
+
+    def sample(self, material: np.ndarray, u_m: np.ndarray, v_m: np.ndarray, log2_footprint: np.ndarray) -> np.ndarray:
+        """Trilinear albedo (N, 3) of textures ``material`` (N,) at surface coordinates in metres.
+
+        ``log2_footprint`` is log2 of the pixel footprint in metres; the mip level is that minus
+        ``log2_texel`` (the same lookup as :meth:`Texture.sample`, for mixed materials at once).
+        """
+        n = len(material)
+        if n == 0:
+            return np.empty((0, 3), np.float32)
+        top = self.top[material]
+        lod = np.clip(log2_footprint - self.log2_texel[material], np.float32(0.0), top.astype(np.float32))
+        base = np.minimum(lod.astype(np.int64), top - 1)
+        frac = (lod - base.astype(np.float32))[:, None]
+        tile = self.tile_m[material]
+        fu = u_m / tile
+        fv = v_m / tile
+        fu -= np.floor(fu)
+        fv -= np.floor(fv)
+        k = material.astype(np.int64) * self.size.shape[1] + base
+        y0 = self.y0[material]
+        # Both levels' tap coordinates go into one padded map (cv2.remap wants maps narrower than 32767).
+        cols = 1024
+        rows = -(-2 * n // cols)
+        mx = np.zeros(rows * cols, np.float32)
+        my = np.zeros(rows * cols, np.float32)
+        for half, level in ((slice(0, n), k), (slice(n, 2 * n), k + 1)):
+            size = self.size.reshape(-1)[level]
+            np.multiply(fu, size, out=mx[half])
+            mx[half] += self.x0.reshape(-1)[level]
+            np.multiply(fv, size, out=my[half])
+            my[half] += y0
+        taps = cv2.remap(self.image, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).reshape(rows * cols, 3)
+        a, b = taps[:n], taps[n : 2 * n]
+        out = b - a
+        out *= frac
+        out += a
+        return out
+
+
+@functools.lru_cache(maxsize=1)
+def texture_atlas() -> TextureAtlas:
+    """The texture library packed into one atlas (shelf packing, largest first; built once per process)."""
+    separate = _build_library()
+    ids = sorted(separate, key=lambda m: (-separate[m].atlas.shape[0], m))
+    width = max(t.atlas.shape[1] for t in separate.values())
+    places: dict[int, tuple[int, int]] = {}
+    x = y = shelf = 0
+    for m in ids:
+        h, w = separate[m].atlas.shape[:2]
+        if x + w > width:
+            x, y, shelf = 0, y + shelf, 0
+        places[m] = (y, x)
+        x, shelf = x + w, max(shelf, h)
+    image = np.zeros((y + shelf, width, 3), np.float32)
+    rows = max(separate) + 1
+    levels = max(t.levels for t in separate.values())
+    log2_texel, tile_m = np.zeros(rows, np.float32), np.ones(rows, np.float32)
+    top, y0 = np.ones(rows, np.int64), np.zeros(rows, np.float32)
+    size, x0 = np.ones((rows, levels + 1), np.float32), np.zeros((rows, levels + 1), np.float32)
+    textures = {}
+    for m, tex in separate.items():
+        (r, c), (h, w) = places[m], tex.atlas.shape[:2]
+        image[r : r + h, c : c + w] = tex.atlas
+        textures[m] = Texture(tex.texel_m, image[r : r + h, c : c + w], tex.sizes, tex.offsets)
+        log2_texel[m] = np.log2(tex.texel_m)
+        tile_m[m] = tex.texel_m * tex.sizes[0]
+        top[m] = tex.levels - 1
+        y0[m] = r + 0.5  # level texels start one row into their block (wrapped border)
+        size[m, : tex.levels] = tex.sizes
+        x0[m, : tex.levels] = c + tex.offsets + 0.5
+    return TextureAtlas(image, textures, log2_texel, tile_m, top, y0, size, x0)
+
+
+def _build_library() -> dict[int, Texture]:
     rng = np.random.default_rng(_LIBRARY_SEED)
     big, small = 1024, 512
     facade_texel = 12.0 / big  # 12 m tiles: whole numbers of windows, bricks and floors
@@ -292,14 +392,18 @@ def texture_library() -> dict[int, Texture]:
     }
 
 
-def shading(normals: np.ndarray, lit: np.ndarray) -> np.ndarray:
-    """Lambertian irradiance factor (N,) for world normals (N, 3); ``lit`` False where in shadow.
+def shading(normals: np.ndarray, lit: np.ndarray, n_dot_l: np.ndarray | None = None) -> np.ndarray:
+    """Lambertian irradiance factor (N,) float32 for world normals (N, 3); ``lit`` False where in shadow.
 
-    Ambient + a sky term for upward-facing surfaces + the sun's ``max(0, n . l)``.
+    Ambient + a sky term for upward-facing surfaces + the sun's ``max(0, n . l)`` (``n_dot_l``
+    (N,) may be passed when already computed).
     """
-    n_dot_l = np.maximum(normals @ LIGHT_DIR, 0.0) * lit
-    up = np.maximum(-normals[:, 1], 0.0)
-    return (AMBIENT + SKY_LIGHT * up + DIFFUSE * n_dot_l).astype(np.float32)
+    normals = np.asarray(normals, np.float32)
+    if n_dot_l is None:
+        n_dot_l = normals @ LIGHT_DIR.astype(np.float32)
+    sun = np.maximum(n_dot_l, np.float32(0.0)) * lit
+    up = np.maximum(-normals[:, 1], np.float32(0.0))
+    return (np.float32(AMBIENT) + np.float32(SKY_LIGHT) * up + np.float32(DIFFUSE) * sun).astype(np.float32)
 
 
 def sky_colour(directions: np.ndarray) -> np.ndarray:

@@ -38,9 +38,11 @@ class RenderedFrame:
     depth_right: np.ndarray
 
 
-def _scene(mesh: Mesh) -> o3d.t.geometry.RaycastingScene:
+def _scene(mesh: Mesh, keep: np.ndarray | None = None) -> o3d.t.geometry.RaycastingScene:
+    """A ray-casting scene of the mesh's triangles (those where ``keep`` is True, if given)."""
+    triangles = mesh.triangles if keep is None else mesh.triangles[keep]
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(triangles.astype(np.uint32)))
     return scene
 
 
@@ -55,6 +57,11 @@ class Renderer:
         self.K = np.asarray(K, np.float64)
         self.width, self.height, self.baseline = width, height, baseline
         self.static_scene = _scene(world.static)
+        # Sun rays rise at ~53 degrees: a ray leaving the ground or an object can only be blocked by
+        # ground that climbs faster than it, so ground triangles under 45 degrees (all but the rare
+        # step where a path passes over itself) are left out of the shadow scene: same answers, cheaper.
+        casters = (world.static.material != mat.GROUND) | (np.abs(world.static.normals[:, 1]) < np.cos(np.radians(45.0)))
+        self.shadow_scene = _scene(world.static, casters) if casters.any() else None
         self.mover_scene = None if world.mover is None else _scene(world.mover)
         self._static_table = _pack(world.static)
         self._mover_table = None if world.mover is None else _pack(world.mover)
@@ -64,7 +71,9 @@ class Renderer:
         ).reshape(-1, 3)
         self.dir_norm = np.tile(np.linalg.norm(self.dirs_cam, axis=1), 2).astype(np.float32)
         self.focal = float(np.sqrt(self.K[0, 0] * self.K[1, 1]))
-        self.textures = mat.texture_library()
+        self.atlas = mat.texture_atlas()
+        self.textures = self.atlas.textures
+        self._light = mat.LIGHT_DIR.astype(np.float32)
 
     def render(self, T_world_cam: np.ndarray, *, T_world_mover: np.ndarray | None = None, gain: float = 1.0) -> RenderedFrame:
         """Render the left (camera 2) and right (camera 3) views of a left-camera pose.
@@ -78,45 +87,54 @@ class Renderer:
         rays[:n, :3] = c
         rays[n:, :3] = c + self.baseline * R[:, 0]
         rays[:n, 3:] = dirs_one
-        rays[n:, 3:] = dirs_one
+        rays[n:, 3:] = rays[:n, 3:]
         hit = self.static_scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
         t = hit["t_hit"].numpy()
-        prim = hit["primitive_ids"].numpy().astype(np.int64)
-        on_mover = np.zeros(2 * n, bool)
+        prim = hit["primitive_ids"].numpy()
+        on_mover = None
         if self.mover_scene is not None and T_world_mover is not None:
             on_mover, t_mover, prim_mover = self._cast_mover(rays, T_world_mover)
             on_mover &= t_mover < t
             t = np.where(on_mover, t_mover, t)
             prim = np.where(on_mover, prim_mover, prim)
         valid = np.isfinite(t)
-        colour = np.empty((2 * n, 3), np.float32)
-        sky_dirs = np.flatnonzero(~valid[:n] | ~valid[n:])
-        sky = mat.sky_colour(dirs_one[sky_dirs].astype(np.float32))
-        colour[sky_dirs], colour[sky_dirs + n] = sky, sky
-        idx = np.flatnonzero(valid)
-        hit_rays, t_hit, prim_hit, norm_hit = rays[idx], t[idx], prim[idx], self.dir_norm[idx]
-        points = hit_rays[:, :3] + hit_rays[:, 3:] * t_hit[:, None]
-        mover_hits = np.flatnonzero(on_mover[idx])
-        if len(mover_hits) == 0:
-            normals, albedo = self._surface(self._static_table, self.world.static.material, points, hit_rays[:, 3:],
-                                            t_hit, prim_hit, norm_hit)
+        # Shade every ray (sky rays with a dummy hit, replaced by the sky below): cheaper than
+        # gathering the hits out and scattering them back.
+        t_hit = np.where(valid, t, np.float32(1.0))
+        prim_hit = np.where(valid, prim, 0).astype(np.int64)
+        dirs = rays[:, 3:]
+        points = rays[:, :3] + dirs * t_hit[:, None]
+        mover_hits = None if on_mover is None else np.flatnonzero(on_mover)
+        if mover_hits is None or len(mover_hits) == 0:
+            normals, albedo = self._surface(self._static_table, self.world.static.material, points, dirs, t_hit,
+                                            prim_hit, self.dir_norm)
         else:
-            normals = np.empty((len(idx), 3), np.float32)
-            albedo = np.empty((len(idx), 3), np.float32)
-            sel = np.flatnonzero(~on_mover[idx])
+            normals = np.empty((2 * n, 3), np.float32)
+            albedo = np.empty((2 * n, 3), np.float32)
+            sel = np.flatnonzero(~on_mover)
             normals[sel], albedo[sel] = self._surface(self._static_table, self.world.static.material, points[sel],
-                                                      hit_rays[sel, 3:], t_hit[sel], prim_hit[sel], norm_hit[sel])
+                                                      dirs[sel], t_hit[sel], prim_hit[sel], self.dir_norm[sel])
             sel = mover_hits
             T_mover_world = np.linalg.inv(T_world_mover).astype(np.float32)
             local = points[sel] @ T_mover_world[:3, :3].T + T_mover_world[:3, 3]
-            local_dirs = hit_rays[sel, 3:] @ T_mover_world[:3, :3].T
+            local_dirs = dirs[sel] @ T_mover_world[:3, :3].T
             n_local, albedo[sel] = self._surface(self._mover_table, self.world.mover.material, local, local_dirs,
-                                                 t_hit[sel], prim_hit[sel], norm_hit[sel])
+                                                 t_hit[sel], prim_hit[sel], self.dir_norm[sel])
             normals[sel] = n_local @ T_world_mover[:3, :3].T.astype(np.float32)
-        lit = self._lit(points, normals)
-        colour[idx] = albedo * mat.shading(normals, lit)[:, None]
-        image = np.clip(colour * np.float32(255.0 * gain) + np.float32(0.5), 0, 255).astype(np.uint8)
-        image = image.reshape(2, self.height, self.width, 3)
+        n_dot_l = normals @ self._light
+        lit = self._lit(points, normals, np.where(valid, n_dot_l, np.float32(0.0)))
+        irradiance = mat.shading(normals, lit, n_dot_l) * np.float32(255.0 * gain)
+        colour = albedo
+        colour *= irradiance[:, None]
+        sky_dirs = np.flatnonzero(~valid[:n] | ~valid[n:])
+        if len(sky_dirs):
+            sky = mat.sky_colour(dirs[sky_dirs]) * np.float32(255.0 * gain)
+            for half in (sky_dirs, sky_dirs + n):
+                keep = ~valid[half]
+                colour[half[keep]] = sky[keep]
+        colour += np.float32(0.5)
+        np.clip(colour, 0, 255, out=colour)
+        image = colour.astype(np.uint8).reshape(2, self.height, self.width, 3)
         depth = np.where(valid, t, np.float32(0.0)).reshape(2, self.height, self.width)
         return RenderedFrame(image[0], image[1], depth[0], depth[1])
 
@@ -126,27 +144,31 @@ class Renderer:
         local = np.concatenate([rays[:, :3] @ R.T + c, rays[:, 3:] @ R.T], axis=1)
         hit = self.mover_scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(local)))
         t = hit["t_hit"].numpy()
-        return np.isfinite(t), t, hit["primitive_ids"].numpy().astype(np.int64)
+        return np.isfinite(t), t, hit["primitive_ids"].numpy()
 
-    def _lit(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """False where the sun is blocked by static geometry (one occlusion query for all points)."""
-        light = mat.LIGHT_DIR.astype(np.float32)
+    def _lit(self, points: np.ndarray, normals: np.ndarray, n_dot_l: np.ndarray) -> np.ndarray:
+        """False where the sun is blocked by static geometry (one occlusion ray per sunward point)."""
         lit = np.zeros(len(points), bool)
-        idx = np.flatnonzero(normals @ light > 0)
-        if len(idx):
+        idx = np.flatnonzero(n_dot_l > 0)
+        if self.shadow_scene is None:
+            lit[idx] = True
+        elif len(idx):
             rays = np.empty((len(idx), 6), np.float32)
-            rays[:, :3] = points[idx] + np.float32(_SHADOW_OFFSET_M) * normals[idx]
-            rays[:, 3:] = light
-            lit[idx] = ~self.static_scene.test_occlusions(o3d.core.Tensor.from_numpy(rays)).numpy()
+            rays[:, :3] = points.take(idx, axis=0)
+            rays[:, :3] += np.float32(_SHADOW_OFFSET_M) * normals.take(idx, axis=0)
+            rays[:, 3:] = self._light
+            lit[idx] = ~self.shadow_scene.test_occlusions(o3d.core.Tensor.from_numpy(rays)).numpy()
         return lit
 
     def _surface(self, table: np.ndarray, materials: np.ndarray, points: np.ndarray, dirs: np.ndarray, t: np.ndarray,
                  prim: np.ndarray, dir_norm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Normals (N, 3) and albedo x tint (N, 3) of hits (points, dirs in the mesh's frame).
 
-        ``table`` is the mesh's per-triangle (normal, uv map, tint) packed by :func:`_pack`.
+        ``table`` is the mesh's per-triangle (normal, uv map, tint) packed by :func:`_pack`. All
+        texture lookups of the frame (every material, and the ground's layers) go through one
+        atlas lookup.
         """
-        rows = table[prim]
+        rows = table.take(prim, axis=0)
         normals = rows[:, 0:3]
         u = np.einsum("ij,ij->i", rows[:, 3:6], points) + rows[:, 6]
         v = np.einsum("ij,ij->i", rows[:, 7:10], points) + rows[:, 10]
@@ -156,40 +178,56 @@ class Renderer:
         footprint = t * dir_norm / np.float32(self.focal) / np.sqrt(np.maximum(cos, np.float32(_MIN_COS)))
         log_fp = np.log2(footprint) + np.float32(_LOD_BIAS)
         material = materials[prim]
-        order = np.argsort(material, kind="stable")
-        counts = np.bincount(material, minlength=1)
-        ends = np.cumsum(counts)
-        albedo = np.empty((len(points), 3), np.float32)
-        for m in np.flatnonzero(counts):
-            idx = order[ends[m] - counts[m] : ends[m]]
-            if m == mat.GROUND:
-                albedo[idx] = self._ground(points[idx], u[idx], v[idx], footprint[idx], log_fp[idx])
-            else:
-                tex = self.textures[int(m)]
-                albedo[idx] = tex.sample(u[idx], v[idx], log_fp[idx] - np.float32(np.log2(tex.texel_m)))
+        ground = np.flatnonzero(material == mat.GROUND)
+        if len(ground) == 0:
+            return normals, self.atlas.sample(material, u, v, log_fp) * rows[:, 11:14]
+        # One lookup per point (on the ground: its heaviest layer), then extra lookups for the few
+        # ground points that blend layers (near the road's edges and lines).
+        layers, offset = self._ground_layers(points.take(ground, axis=0), footprint[ground])
+        weights = np.stack([w for w, _ in layers])
+        layer_ids = np.array([m for _, m in layers], material.dtype)
+        heaviest = np.argmax(weights, axis=0)
+        textures = material.copy()
+        textures[ground] = layer_ids[heaviest]
+        albedo = self.atlas.sample(textures, u, v, log_fp)
+        blend = np.flatnonzero((weights.max(axis=0) < 1.0) | (offset > 0.0))
+        if len(blend):
+            pts = ground[blend]
+            mixed = albedo[pts] * weights[heaviest[blend], blend][:, None] + offset[blend, None]
+            for k, m in enumerate(layer_ids):
+                extra = np.flatnonzero((weights[k, blend] > 0.0) & (heaviest[blend] != k))
+                if len(extra):
+                    at = pts[extra]
+                    taps = self.atlas.sample(np.full(len(at), m, material.dtype), u[at], v[at], log_fp[at])
+                    mixed[extra] += weights[k, blend[extra], None] * taps
+            albedo[pts] = mixed
         return normals, albedo * rows[:, 11:14]
 
-    def _ground(self, points: np.ndarray, u: np.ndarray, v: np.ndarray, footprint: np.ndarray,
-                log_fp: np.ndarray) -> np.ndarray:
-        """Road, edge lines, kerb, pavement and grass, chosen by the distance to the driven path."""
+    def _ground_layers(self, points: np.ndarray, footprint: np.ndarray) -> tuple[list[tuple[np.ndarray, int]], np.ndarray]:
+        """Road, edge lines, kerb, pavement and grass, chosen by the distance to the driven path.
+
+        Returns the per-point weights of the ground's texture layers ``[(weight (N,), material)]``
+        and a constant (N,) added to their sum: asphalt with a painted edge line, blended in turn
+        towards kerb, pavement and grass across each boundary (a ramp two footprints wide).
+        """
         d = lookup_distance(self.world.path_map, points[:, 0], points[:, 2])
         width = 2.0 * np.maximum(footprint, np.float32(0.02))
 
         def step(edge: float) -> np.ndarray:
-            return np.clip(0.5 + (d - np.float32(edge)) / width, 0.0, 1.0)[:, None]
+            return np.clip(0.5 + (d - np.float32(edge)) / width, 0.0, 1.0)
 
-        road = self.textures[mat.ASPHALT]
-        out = road.sample(u, v, log_fp - np.float32(np.log2(road.texel_m)))
         line = step(EDGE_LINE_M[0]) * (1.0 - step(EDGE_LINE_M[1]))
-        out += line * (np.float32(0.85) * (0.9 + 0.3 * out) - out)
-        for edge, m in ((ROAD_HALF_WIDTH_M, mat.KERB), (KERB_END_M, mat.PAVEMENT), (PAVEMENT_END_M, mat.GRASS)):
-            w = step(edge)
-            sel = np.flatnonzero(w[:, 0] > 0)
-            if len(sel):
-                t = self.textures[m]
-                other = t.sample(u[sel], v[sel], log_fp[sel] - np.float32(np.log2(t.texel_m)))
-                out[sel] += w[sel] * (other - out[sel])
-        return out
+        w_kerb, w_pavement, w_grass = step(ROAD_HALF_WIDTH_M), step(KERB_END_M), step(PAVEMENT_END_M)
+        # Nested blends out = lerp(lerp(lerp(road, kerb, wk), pavement, wp), grass, wg), expanded;
+        # the line paints road -> 0.765 + 0.255 road (0.85 x (0.9 + 0.3 x road)).
+        road = (1.0 - w_kerb) * (1.0 - w_pavement) * (1.0 - w_grass)
+        weights = [
+            (road * (1.0 - np.float32(0.745) * line), mat.ASPHALT),
+            (w_kerb * (1.0 - w_pavement) * (1.0 - w_grass), mat.KERB),
+            (w_pavement * (1.0 - w_grass), mat.PAVEMENT),
+            (w_grass, mat.GRASS),
+        ]
+        return weights, (road * np.float32(0.765) * line).astype(np.float32)
 
 
 def _pack(mesh: Mesh) -> np.ndarray:

@@ -20,7 +20,10 @@ from scipy.spatial import cKDTree
 
 from vo.data.synth import materials as mat
 
-CAMERA_HEIGHT_M = 1.65  # KITTI's colour cameras sit 1.65 m above the road
+#: KITTI's colour cameras sit 1.65 m above the road; so do ours, measured straight down to the road
+#: under the camera. A plane fitted to the road a few metres ahead can be a few cm nearer or
+#: farther on hills (the road's vertical curvature).
+CAMERA_HEIGHT_M = 1.65
 ROAD_HALF_WIDTH_M = 4.8  # asphalt (two lanes and a parking strip each side of the centre line)
 KERB_END_M = 5.0
 PAVEMENT_END_M = 7.5
@@ -161,7 +164,7 @@ def default_trajectory(frames: int, rng: np.random.Generator) -> np.ndarray:
     """A drive of ``frames`` camera poses T_world_cam (N, 4, 4), the first one the identity.
 
     Straights and smoothed turns of both directions (the first two turns have opposite signs),
-    speed 0.55-1.45 m per frame, gentle hills, small pitch and roll.
+    speed 0.55-1.45 m per frame, gentle hills (slope below 3 degrees), small pitch and roll.
     """
     speed = np.clip(1.0 + 0.35 * np.sin(np.arange(frames) * 2 * np.pi / rng.uniform(80, 160) + rng.uniform(0, 6.3))
                     + 0.08 * gaussian_filter1d(rng.standard_normal(frames), 5.0) * 4, 0.55, 1.45)
@@ -183,8 +186,9 @@ def default_trajectory(frames: int, rng: np.random.Generator) -> np.ndarray:
     kappa = gaussian_filter1d(np.array(curvature), 4.0 / ds)
     heading = np.concatenate([[0.0], np.cumsum(kappa[:-1]) * ds])
     s_grid = np.arange(len(kappa)) * ds
-    hill_amp, hill_len, hill_phase = rng.uniform(0.3, 1.5), rng.uniform(150.0, 300.0), rng.uniform(0, 2 * np.pi)
-    height = hill_amp * (np.sin(2 * np.pi * s_grid / hill_len + hill_phase) - np.sin(hill_phase))
+    # Hills start at a crest or a dip, so the first camera (the world frame) is nearly level.
+    hill_amp, hill_len, hill_sign = rng.uniform(0.3, 1.2), rng.uniform(150.0, 300.0), rng.choice([-1.0, 1.0])
+    height = hill_sign * hill_amp * (np.cos(2 * np.pi * s_grid / hill_len) - 1.0)
     x = np.concatenate([[0.0], np.cumsum(np.sin(heading[:-1])) * ds])
     z = np.concatenate([[0.0], np.cumsum(np.cos(heading[:-1])) * ds])
     slope = np.gradient(height, ds)
@@ -246,13 +250,12 @@ def _dense_path(T_world_cam: np.ndarray, step: float = 0.25) -> _Path:
     forward = np.concatenate([forward[:1], forward, forward[-1:]])
     seg = np.linalg.norm(np.diff(centres, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(int(s[-1] / step), 1) + 1
-    s_dense = np.linspace(0.0, s[-1], n)
+    s_dense = np.arange(max(int(s[-1] / step), 1) + 1) * step  # fixed spacing: a longer path keeps the prefix
     ground = np.stack([np.interp(s_dense, s, centres[:, k]) for k in range(3)], axis=1)
     fwd = np.stack([np.interp(s_dense, s, forward[:, k]) for k in range(3)], axis=1)
     fwd[:, 1] = 0.0
     fwd /= np.maximum(np.linalg.norm(fwd, axis=1, keepdims=True), 1e-9)
-    right = np.stack([fwd[:, 2], np.zeros(n), -fwd[:, 0]], axis=1)
+    right = np.stack([fwd[:, 2], np.zeros(len(s_dense)), -fwd[:, 0]], axis=1)
     return _Path(ground, fwd, right, s_dense)
 
 
@@ -261,6 +264,7 @@ def _path_map(path: _Path) -> PathMap:
     lo = xz.min(axis=0) - _MARGIN_M
     hi = xz.max(axis=0) + _MARGIN_M
     res = max(0.1, float(np.sqrt(np.prod(hi - lo) / 30e6)))
+    lo = np.floor(lo / res) * res  # on a fixed lattice, so a longer path keeps the raster's values
     shape = (int((hi[1] - lo[1]) / res) + 1, int((hi[0] - lo[0]) / res) + 1)
     img = np.full(shape, 255, np.uint8)
     pts = np.round((xz - lo) / res * 16).astype(np.int32).reshape(-1, 1, 2)
@@ -289,6 +293,7 @@ def _ground_mesh(path: _Path, b: _MeshBuilder) -> None:
     xz = path.ground[:, [0, 2]]
     lo = xz.min(axis=0) - _MARGIN_M
     hi = xz.max(axis=0) + _MARGIN_M
+    lo = np.floor(lo / _GROUND_CELL_M) * _GROUND_CELL_M  # vertices on a fixed lattice
     gx = np.arange(lo[0], hi[0] + _GROUND_CELL_M, _GROUND_CELL_M)
     gz = np.arange(lo[1], hi[1] + _GROUND_CELL_M, _GROUND_CELL_M)
     X, Z = np.meshgrid(gx, gz)
@@ -356,10 +361,16 @@ def _frame_at(path: _Path, i: int) -> np.ndarray:
 
 
 def _street(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.random.Generator) -> None:
-    """Buildings, background blocks, walls, hedges, kiosks, poles, trees and parked cars."""
+    """Buildings, background blocks, walls, hedges, kiosks, poles, trees and parked cars.
+
+    Every side and kind of object draws from its own random stream, in order along the path, so
+    a longer path adds objects at its end and keeps the others (the world does not depend on how
+    many frames are rendered).
+    """
     up = -_DOWN
     length = path.s[-1]
-    for side in (-1.0, 1.0):
+    for side, side_rng in zip((-1.0, 1.0), rng.spawn(2), strict=True):
+        rng, furniture_rng = side_rng.spawn(2)
         s = rng.uniform(-10.0, 5.0)
         while s < length + 20.0:
             if rng.random() < 0.25:  # an open area: grass, trees, a wall or hedge, a distant block
@@ -380,7 +391,7 @@ def _street(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.random.Genera
                 b.box(centre, R, np.array([depth / 2, height / 2, width / 2]), material, tint,
                       rng.uniform(0, 12), v_base=float(path.ground[i][1]))
             s += width + rng.uniform(0.0, 3.0)
-        _street_furniture(path, placer, b, rng, side)
+        _street_furniture(path, placer, b, furniture_rng, side)
 
 
 def _tree(b: _MeshBuilder, ground: np.ndarray, rng: np.random.Generator) -> None:
@@ -422,6 +433,8 @@ def _open_area(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.random.Gen
 def _street_furniture(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.random.Generator, side: float) -> None:
     up = -_DOWN
     length = path.s[-1] + 20.0
+    pole_rng, tree_rng, car_rng, kiosk_rng = rng.spawn(4)
+    rng = pole_rng
     s = rng.uniform(0.0, 20.0)
     while s < length:  # poles (street lights, signs)
         i = path.at(s)
@@ -433,6 +446,7 @@ def _street_furniture(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.ran
             b.box(pos + up * (height - 0.2) - side * path.right[i] * 0.6, _frame_at(path, i),
                   np.array([0.7, 0.08, 0.12]), mat.METAL, np.ones(3))
         s += rng.uniform(18.0, 40.0)
+    rng = tree_rng
     s = rng.uniform(0.0, 15.0)
     while s < length:  # pavement trees
         i = path.at(s)
@@ -440,6 +454,7 @@ def _street_furniture(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.ran
         if placer.try_place(pos, path.tangent[i], 0.3, 0.3, 6.0):
             _tree(b, pos, rng)
         s += rng.uniform(8.0, 30.0)
+    rng = car_rng
     s = rng.uniform(0.0, 10.0)
     while s < length:  # parked cars, in rows with gaps
         i = path.at(s)
@@ -448,6 +463,7 @@ def _street_furniture(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.ran
             colour = _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))] * rng.uniform(0.85, 1.1)
             _car(b, pos, _yaw_jitter(_frame_at(path, i), rng), rng, colour)
         s += rng.uniform(5.2, 9.0)
+    rng = kiosk_rng
     s = rng.uniform(0.0, 40.0)
     while s < length:  # kiosks, bus shelters, bins: occluders on the pavement
         i = path.at(s)
@@ -483,14 +499,18 @@ def _mover(path: _Path, T_world_cam: np.ndarray, rng: np.random.Generator) -> tu
 def build_world(T_world_cam: np.ndarray, rng: np.random.Generator, *, moving_object: bool = False) -> World:
     """Lay a street out around the camera path ``T_world_cam`` (N, 4, 4).
 
-    The road follows the path (continued straight before its start and after its end) (the camera drives on its centre line, 1.65 m above it); objects are
-    placed with ``rng`` and kept off every part of the path (loops included).
+    The road follows the path (continued straight before its start and after its end); the
+    camera drives on its centre line, ``CAMERA_HEIGHT_M`` (1.65 m, KITTI) above the road. Objects
+    are placed with ``rng`` and kept off every part of the path (loops included). Objects, the
+    ground mesh and the path raster depend on a prefix of the path only, so a longer path extends
+    the world without changing it (except where the path loops back onto itself).
     """
     path = _dense_path(T_world_cam)
     path_map = _path_map(path)
     placer = _Placer(path_map)
     b = _MeshBuilder()
     _ground_mesh(path, b)
-    _street(path, placer, b, rng)
-    mover, T_world_mover = _mover(path, T_world_cam, rng) if moving_object else (None, None)
+    street_rng, mover_rng = rng.spawn(2)
+    _street(path, placer, b, street_rng)
+    mover, T_world_mover = _mover(path, T_world_cam, mover_rng) if moving_object else (None, None)
     return World(b.build(), path_map, mover, T_world_mover)

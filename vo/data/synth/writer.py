@@ -7,7 +7,8 @@ Odometry layout (readable by :class:`vo.data.kitti.KittiOdometrySequence`)::
     ROOT/sequences/NN/depth_2/                z-depth of camera 2, uint16 metres x 256, 0 = sky / beyond 255 m
     ROOT/sequences/NN/calib.txt               P0..P3 (P0 = P2, P1 = P3 = P2 shifted by the baseline)
     ROOT/sequences/NN/times.txt               10 Hz
-    ROOT/sequences/NN/synth.json              the arguments that made it (the cache key)
+    ROOT/sequences/NN/synth.json              the arguments that made it (the cache key), and the
+                                              camera height above the road (1.65 m, as KITTI's)
     ROOT/poses/NN.txt                         T_world_cam of camera 2 (= camera 0), first = identity
 
 Raw layout (readable by :class:`vo.data.kitti.KittiRawDrive`)::
@@ -17,6 +18,11 @@ Raw layout (readable by :class:`vo.data.kitti.KittiRawDrive`)::
 
 A sequence is rendered into a hidden temporary folder that is renamed into place last, so an
 interrupted run never leaves a sequence that looks complete.
+
+The sequence id (and seed) picks the world; the number of frames does not change it: the default
+drive is generated for 4000 frames and a sequence takes its first ``frames`` poses, and the street
+is laid out along them plus 100 more, so a longer sequence starts with the same images (only
+content beyond the laid-out street, more than about 100 m past the last frame, can differ).
 """
 
 from __future__ import annotations
@@ -38,8 +44,8 @@ from scipy.ndimage import gaussian_filter1d
 from tqdm import tqdm
 
 from vo.data.images import write_depth_png, write_png
-from vo.data.synth.render import Renderer
-from vo.data.synth.world import build_world, default_trajectory, rebase
+from vo.data.synth.render import RenderedFrame, Renderer
+from vo.data.synth.world import CAMERA_HEIGHT_M, build_world, default_trajectory, rebase
 from vo.errors import DataError, TrajectoryFileError
 from vo.geometry import intrinsics_matrix, resize_intrinsics
 from vo.trajectory_io import atomic_write_text, read_trajectory, write_kitti
@@ -47,7 +53,7 @@ from vo.trajectory_io import atomic_write_text, read_trajectory, write_kitti
 log = logging.getLogger(__name__)
 
 #: Bump when the rendering changes, so that cached sequences are rendered again.
-SYNTH_VERSION = 3
+SYNTH_VERSION = 4
 BASELINE_M = 0.54
 FRAME_RATE_HZ = 10.0
 RAW_DATE = "2000_01_01"
@@ -56,7 +62,10 @@ _KITTI_K = intrinsics_matrix(721.5377, 721.5377, 609.5593, 172.854)
 _KITTI_SIZE = (1242, 375)
 _MAX_DEPTH_M = 255.0
 LAYOUTS = ("odometry", "raw")
-_LOOKAHEAD_FRAMES = 100  # the default drive is planned this far past the last frame
+_LOOKAHEAD_FRAMES = 100  # the street is laid out this far past the last frame
+#: The default drive is generated for this many frames (or more when asked for), and a sequence
+#: takes its first ones, so ``frames`` does not change the drive or the world around it.
+_DRIVE_FRAMES = 4000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +85,8 @@ class SynthParams:
     version: int = SYNTH_VERSION
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        """The parameters plus the fixed rig geometry (camera height above the road, stereo baseline)."""
+        return {**dataclasses.asdict(self), "camera_height_m": CAMERA_HEIGHT_M, "baseline_m": BASELINE_M}
 
 
 def normalize_seq(seq: str | int) -> str:
@@ -108,8 +118,9 @@ def _trajectories(params: SynthParams) -> tuple[np.ndarray, np.ndarray]:
     """(camera poses, the longer path the street is laid out along: the drive continues past the end)."""
     if params.poses_file is None:
         traj_seed = _seed_sequence(params.seq, params.seed).spawn(3)[0]
-        layout = default_trajectory(params.frames + _LOOKAHEAD_FRAMES, np.random.default_rng(traj_seed))
-        return layout[: params.frames], layout
+        drive = default_trajectory(max(_DRIVE_FRAMES, params.frames + _LOOKAHEAD_FRAMES),
+                                   np.random.default_rng(traj_seed))
+        return drive[: params.frames], drive[: params.frames + _LOOKAHEAD_FRAMES]
     trajectory = read_trajectory(params.poses_file)
     if len(trajectory) < params.frames:
         raise TrajectoryFileError(
@@ -124,9 +135,9 @@ def exposure_gains(params: SynthParams) -> np.ndarray:
     if not params.exposure_changes:
         return np.ones(params.frames)
     rng = np.random.default_rng(_seed_sequence(params.seq, params.seed).spawn(3)[2])
-    walk = gaussian_filter1d(rng.standard_normal(params.frames + 40), 6.0)[20:-20]
+    walk = gaussian_filter1d(rng.standard_normal(max(_DRIVE_FRAMES, params.frames) + 40), 6.0)[20:-20]
     walk = walk / max(float(np.abs(walk).max()), 1e-9)
-    return np.exp(0.4 * walk)
+    return np.exp(0.4 * walk[: params.frames])
 
 
 def _matrix_text(values: np.ndarray) -> str:
@@ -236,17 +247,16 @@ def _render_into(folder: Path, params: SynthParams, T_world_cam: np.ndarray, T_l
         names = [f"{i:010d}.png" for i in range(params.frames)]
     for d in dirs.values():
         d.mkdir(parents=True)
-    # PNG encoding releases the GIL: it overlaps with rendering the next frame.
-    with ThreadPoolExecutor(max_workers=2) as pool:
+    # One thread renders (open3d's ray casting is multi-threaded itself and holds the GIL; more
+    # rendering threads only contend for it); PNG encoding, which releases the GIL, overlaps in a
+    # second one. Every frame is a pure function of its index: the files do not depend on timing.
+    with ThreadPoolExecutor(max_workers=1) as pool:
         pending: deque[Future] = deque()
         for i in tqdm(range(params.frames), desc=f"vo-synth {params.seq}", unit="frame", disable=not progress):
             mover = None if world.T_world_mover is None else world.T_world_mover[i]
             frame = renderer.render(T_world_cam[i], T_world_mover=mover, gain=float(gains[i]))
-            pending.append(pool.submit(write_png, dirs["image_2"] / names[i], frame.left))
-            pending.append(pool.submit(write_png, dirs["image_3"] / names[i], frame.right))
-            if "depth_2" in dirs:
-                pending.append(pool.submit(write_depth_png, dirs["depth_2"] / names[i], _storable(frame.depth_left)))
-            while len(pending) > 12:
+            pending.append(pool.submit(_write_frame, dirs, names[i], frame))
+            while len(pending) > 4:
                 pending.popleft().result()
         for future in pending:
             future.result()
@@ -260,6 +270,13 @@ def _render_into(folder: Path, params: SynthParams, T_world_cam: np.ndarray, T_l
         for cam in ("image_02", "image_03"):
             (folder / cam / "timestamps.txt").write_text(stamps)
     (folder / "synth.json").write_text(json.dumps(params.to_json(), indent=2, sort_keys=True) + "\n")
+
+
+def _write_frame(dirs: dict[str, Path], name: str, frame: RenderedFrame) -> None:
+    write_png(dirs["image_2"] / name, frame.left)
+    write_png(dirs["image_3"] / name, frame.right)
+    if "depth_2" in dirs:
+        write_depth_png(dirs["depth_2"] / name, _storable(frame.depth_left))
 
 
 def _storable(depth: np.ndarray) -> np.ndarray:

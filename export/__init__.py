@@ -3,6 +3,5 @@
 Modules: :mod:`export.onnx` (export, metadata, self-check), :mod:`export.quantize` (int8, fp16),
 :mod:`export.frames` (check / calibration frames), :mod:`export.variants` (speed and depth change),
 :mod:`export.cli_export` (the command). Needs the ``train`` extra (torch, onnx); the run time
-(``vo/``) only reads the exported file. Nothing is imported here, so ``export.cli`` can set
-``ATEN_CPU_CAPABILITY`` before torch loads.
+(``vo/``) only reads the exported file.
 """

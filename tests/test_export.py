@@ -8,7 +8,6 @@ the real network's.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import cv2
@@ -16,7 +15,6 @@ import numpy as np
 import onnx
 import pytest
 
-os.environ.setdefault("ATEN_CPU_CAPABILITY", "avx2")
 torch = pytest.importorskip("torch")
 
 from export.cli import main as vo_export  # noqa: E402

@@ -23,8 +23,9 @@ from training.trainer import build_models, evaluate_loss, train
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "training" / "configs"
 STEPS = 60
-#: Learning rates for a short test run: 1e-3 makes the Pose-CNN runs learn within STEPS; DDVO
-#: from scratch keeps the paper's 1e-4 (at 1e-3 its tiny network overshoots on this clip).
+#: Learning rates for a short test run. The configs (and the paper, section 5) use 1e-4; the
+#: Pose-CNN runs (and the hybrid fine-tuning) use 1e-3 here only so that they learn within STEPS;
+#: DDVO from scratch keeps the paper's 1e-4 (at 1e-3 its tiny network overshoots on this clip).
 TEST_LR = {"baseline": 1e-3, "posecnn": 1e-3, "hybrid": 1e-3, "ddvo": 1e-4}
 
 
@@ -100,6 +101,17 @@ def test_hybrid_keeps_the_pose_cnn_frozen(trained) -> None:
     assert not all(torch.equal(start["depth_net"][k], v) for k, v in end["depth_net"].items())
 
 
+def test_hybrid_starts_no_worse_than_its_posecnn(trained, workdir: Path) -> None:
+    """DDVO refining the Pose-CNN's poses must not raise the loss of the model it starts from (it was
+    1.93 against 1.12 when the coarse scales' inverse depth was in another unit than the finest)."""
+    _, posecnn = trained("posecnn")
+    init = {"model.init_checkpoint": posecnn.checkpoint}
+    posecnn_loss = _loss_of(load_train_config(CONFIGS / "posecnn.yaml", _overrides(workdir, **init)), None, workdir / "cache")
+    hybrid_loss = _loss_of(load_train_config(CONFIGS / "hybrid.yaml", _overrides(workdir, **init)), None, workdir / "cache")
+    print(f"photometric loss at the posecnn checkpoint: posecnn {posecnn_loss:.4f}, hybrid {hybrid_loss:.4f}")
+    assert hybrid_loss <= posecnn_loss
+
+
 def test_existing_run_is_not_overwritten(trained, workdir: Path) -> None:
     cfg, _ = trained("posecnn")
     with pytest.raises(Exception, match="already holds checkpoints; pass --resume"):
@@ -112,7 +124,7 @@ def _cli(out: Path, root: Path, *extra: str) -> list[str]:
 
 
 def _run_env() -> dict[str, str]:
-    return {**os.environ, "OMP_NUM_THREADS": "1", "ATEN_CPU_CAPABILITY": os.environ.get("ATEN_CPU_CAPABILITY", "avx2")}
+    return {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 @pytest.mark.slow

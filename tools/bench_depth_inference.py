@@ -22,13 +22,10 @@ ratios within one run are the comparable figures.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("ATEN_CPU_CAPABILITY", "avx2")  # before torch: its AVX-512 ELU is much slower here
-
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+import os
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections import defaultdict  # noqa: E402
@@ -189,7 +186,7 @@ def main() -> None:
     rows = [r for res in results.values() for r in res["rows"]]
     load = os.getloadavg()
     print(f"batch 1, {args.threads} threads, median of {args.runs} runs after {args.warmup}; "
-          f"ATEN_CPU_CAPABILITY={os.environ['ATEN_CPU_CAPABILITY']}; load average {load[0]:.1f} on {os.cpu_count()} cores")
+          f"ATEN_CPU_CAPABILITY={os.environ.get('ATEN_CPU_CAPABILITY', 'default')}; load average {load[0]:.1f} on {os.cpu_count()} cores")
     print(f"d% = abs rel of the variant's depth against fp32's (median-scaled) on {len(frames) - args.calib_count} "
           f"frames of {frames.source} not used for calibration")
     print("median ms per frame:")

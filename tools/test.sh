@@ -3,5 +3,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/setup.sh
-export ATEN_CPU_CAPABILITY=${ATEN_CPU_CAPABILITY:-avx2}
 .venv/bin/python -m pytest "$@"

@@ -3,20 +3,17 @@
 Each imports its command module lazily through ``vo.cli.entry_points._launch``, which turns the
 project's errors into one line and exit status 1.
 
-``ATEN_CPU_CAPABILITY`` is set to ``avx2`` (unless the user set it) before torch is imported:
-torch reads it once at load time, and on AVX-512 CPUs some torch builds dispatch ELU (the
-Depth-CNN's activation) to a much slower AVX-512 kernel. ``tools/bench_elu_dispatch.py``
-measures both settings on the machine at hand.
+On some AVX-512 CPUs torch dispatches ELU (the Depth-CNN's activation) to a much slower kernel;
+``tools/bench_elu_dispatch.py`` measures both dispatches on the machine at hand, and where AVX2
+wins, ``export ATEN_CPU_CAPABILITY=avx2`` before training. It is not forced: on the machine this
+was developed on, AVX-512 was the faster one (DepthNet step 0.107 s vs 0.153 s, ELU x1.8).
 """
 
 from __future__ import annotations
 
-import os
 import sys
 
-os.environ.setdefault("ATEN_CPU_CAPABILITY", "avx2")
-
-from vo.cli.entry_points import _launch  # noqa: E402  (after the environment variable, before torch)
+from vo.cli.entry_points import _launch
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -13,8 +13,6 @@ import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("ATEN_CPU_CAPABILITY", "avx2")  # before torch; see training/cli.py
-
 import yaml  # noqa: E402
 
 from vo.errors import ConfigError  # noqa: E402

@@ -17,24 +17,30 @@ TRIPLET_TARGET_MEAN = 10.0  # the official code rescales a triplet's mean invers
 
 
 def normalize_inverse_depth(inv_depths: list[Tensor], variant: str = "image") -> list[Tensor]:
-    """Scale-normalised inverse depths ``eta(d)`` (paper eq. 7), one scale for all pyramid levels.
+    """Scale-normalised inverse depths ``eta(d)`` (paper eq. 7).
 
     Args:
         inv_depths: pyramid of (B, F, 1, h, w) inverse depths (F frames of a sample), finest first.
-        variant: ``"image"``: ``eta(d) = N d / sum(d)`` per frame, the mean taken on the finest
-            scale (paper eq. 7; mean becomes 1); ``"triplet"``: one scalar per sample, the mean
-            over its F frames becomes 10 (the official code's variant).
+        variant: ``"image"``: ``eta(d) = N d / sum(d)`` applied to every depth map the loss uses,
+            i.e. per frame and per scale (paper eq. 7 on each ``D_i^(k)`` of eq. 15; each mean
+            becomes 1), so all scales of a frame share one depth unit and one translation fits
+            them all; ``"triplet"``: the official code's variant, one scalar per sample from the
+            finest scale (the mean over its F frames becomes 10), applied to every scale.
 
     Returns:
-        The pyramid divided by the (not detached) per-frame or per-sample mean.
+        The pyramid divided by the (not detached) means.
+
+    With ``"image"`` a network whose coarse outputs are a different multiple of its finest output
+    (as at initialisation: the scales' sigmoid heads are independent) gets the same normalised
+    pyramid as one whose scales agree. With one scalar for all scales the coarse scales would be
+    in another unit than the finest one, and a pose fitted to the finest scale (DDVO's, for
+    instance) would be wrong for them by that ratio.
     """
     if variant not in NORMALIZATIONS:
         raise ValueError(f"unknown inverse-depth normalisation {variant!r}; expected one of {NORMALIZATIONS}")
-    finest = inv_depths[0]
     if variant == "image":
-        scale = finest.mean(dim=(2, 3, 4), keepdim=True)
-    else:
-        scale = finest.mean(dim=(1, 2, 3, 4), keepdim=True) / TRIPLET_TARGET_MEAN
+        return [d / d.mean(dim=(2, 3, 4), keepdim=True) for d in inv_depths]
+    scale = inv_depths[0].mean(dim=(1, 2, 3, 4), keepdim=True) / TRIPLET_TARGET_MEAN
     return [d / scale for d in inv_depths]
 
 

@@ -44,7 +44,7 @@ class LossConfig:
     smoothness_scales: tuple[int, ...] = (2, 3)  # the finest inverse depth downsampled by 2^s (two coarsest of three)
     edge_aware: bool = True  # exp(-|laplacian I|) weight of eq. 16 (the official code computes it, never applies it)
     normalize: bool = True  # inverse-depth normalisation eta of eq. 7 (off in the "baseline" configuration)
-    normalization: str = "image"  # "image": per image, mean 1 (paper eq. 7); "triplet": one scalar per triplet, mean 10 (official code)
+    normalization: str = "image"  # "image": per image and scale, mean 1 (paper eq. 7); "triplet": one scalar per triplet, mean 10 (official code)
 
     def __post_init__(self) -> None:
         if self.normalization not in NORMALIZATIONS:

@@ -77,6 +77,37 @@ def test_synthetic_gt_depth_ate_under_one_percent_of_the_path(synth_root: Path, 
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("seq", ["00", "03"])
+def test_smoothing_is_no_worse_than_raw_tracking_on_synthetic_sequences(
+        seq: str, synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Issue 3: "on synthetic sequences, ATE with smoothing is no worse than without".
+
+    The tracker's raw poses do not depend on the graph, so one run gives both trajectories.
+    Measured at 100 frames (ATE[sim3] smoothed / raw): 00 0.023 / 0.035 m, 03 0.041 / 0.067 m;
+    sequences 01, 02, 04, 05, 07 and 08 improve by 13-47% too.
+    """
+    from vo.data.synth import ensure_sequence
+    from vo.depth import make_depth_source
+    from vo.eval import evaluate_trajectory
+    from vo.pipeline import run_pipeline
+
+    root = synth_root if seq == "00" else ensure_sequence(tmp_path_factory.mktemp(f"synth{seq}"), seq,
+                                                           frames=SYNTH_FRAMES, progress=False)
+    source = KittiOdometrySequence(root, seq, camera=2, with_depth=True)
+    result = run_pipeline(source, make_depth_source("gt"), RunConfig(), progress=False)
+    assert result.gt is not None and len(result.frames) == SYNTH_FRAMES
+
+    def ate(est) -> float:
+        return evaluate_trajectory(result.gt, est, alignments=("sim3",)).to_dict()["ate_rmse_m[sim3]"]
+
+    smoothed, raw = ate(result.est), ate(result.raw)
+    print(f"synthetic {seq}: ATE[sim3] smoothed {smoothed:.4f} m, raw {raw:.4f} m")
+    assert raw < 0.01 * result.gt.path_length()  # the front end works, so the comparison means something
+    assert not np.allclose(result.est.T_world_cam, result.raw.T_world_cam)  # the graph did something
+    assert smoothed <= raw
+
+
+@pytest.mark.slow
 def test_real_kitti_06_with_stereo_depth(kitti_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "06"
     assert _vo_run("--root", str(kitti_root), "--seq", "06", "--camera", "0", "--depth", "stereo",

@@ -4,14 +4,22 @@ Pairs: consecutive frames of a synthetic sequence (``vo.data.synth.ensure_sequen
 ground-truth depth) and the two real TUM fr1/xyz pairs (``../shared/data/tum_fr1xyz``, run at
 320x240, half their size, intrinsics rescaled; 416x128 would distort them). Both methods get the
 reference frame's depth (Open3D also needs, and gets, the current frame's depth; TUM case_2 has
-none, so Open3D is skipped there) with ``depth_max`` set (4 m TUM, 80 m synthetic) and ``depth_diff_max`` 0.03 m (TUM, Open3D's default)
-or 0.5 m (synthetic street scale: at 0.03 m Open3D finds no correspondences there). Open3D runs with its default iterations
-(20, 10, 5 over 3 levels) and with 5 levels of 30 (our pyramid and iteration limit).
+none, so Open3D is skipped there) with ``depth_max`` set (4 m TUM, 80 m synthetic). Both start
+from the identity. Open3D runs with its default iterations (20, 10, 5 over 3 levels) and with 5
+levels of 30 (our pyramid and iteration limit).
 
-Prints ms per pair (median over repeats, DVO including its per-reference precomputation),
-the speed ratio, translation / rotation errors against ground truth, and a profile of DVO.
+Open3D's ``depth_diff_max`` (its correspondence gate: a warped reference point must land within
+it of the current frame's depth) must exceed the depth change between the two frames at the
+initial pose, or Open3D finds no correspondences and returns (nearly) the identity: metre-scale
+errors. Indoors (TUM) its default 0.03 m is right; the synthetic street sequence moves about 1 m
+per frame, so there the default is 1.0 m and a sweep over 0.5, 1, 2 and 4 m is printed too
+(``--o3d-sweep``), so that Open3D is compared at its best gate.
 
-    .venv/bin/python tools/bench_dvo.py [--frames 21] [--repeats 5] [--cache DIR]
+Prints ms per pair (median over repeats, wall clock and process CPU time, DVO including its
+per-reference precomputation), the speed ratio, translation / rotation errors against ground
+truth, and a profile of DVO.
+
+    .venv/bin/python tools/bench_dvo.py [--frames 21] [--repeats 5] [--cache DIR] [--seq 00] [--o3d-sweep]
 """
 
 from __future__ import annotations
@@ -39,18 +47,21 @@ from vo.dvo import DvoConfig, DvoReference  # noqa: E402
 from vo.geometry import resize_intrinsics, se3_inverse  # noqa: E402
 
 O3D_SETTINGS = {"o3d default (20,10,5)": (20, 10, 5), "o3d 5x30": (30, 30, 30, 30, 30)}
+#: Open3D's correspondence gate on the synthetic pairs (metres): above the ~1 m depth change per frame.
+SYNTHETIC_DEPTH_DIFF_MAX = 1.0
+O3D_SWEEP = (0.5, 1.0, 2.0, 4.0)
 
 
-def synthetic_pairs(cache: Path, frames: int) -> list[dict]:
-    root = ensure_sequence(cache, "00", frames=frames, width=416, height=128)
-    seq = KittiOdometrySequence(root, "00", camera=2, with_depth=True)
+def synthetic_pairs(cache: Path, frames: int, seq_id: str = "00") -> list[dict]:
+    root = ensure_sequence(cache, seq_id, frames=frames, width=416, height=128)
+    seq = KittiOdometrySequence(root, seq_id, camera=2, with_depth=True)
     items = [seq[i] for i in range(len(seq))]
     pairs = []
     for a, b in zip(items[:-1], items[1:], strict=True):
         pairs.append({
             "ref_rgb": a.image, "cur_rgb": b.image, "ref_depth": a.depth, "cur_depth": b.depth, "K": a.K,
             "gt": se3_inverse(b.T_world_cam_gt) @ a.T_world_cam_gt, "depth_max": 80.0,
-            "depth_diff_max": 0.5,
+            "depth_diff_max": SYNTHETIC_DEPTH_DIFF_MAX,
         })
     return pairs
 
@@ -76,13 +87,15 @@ def tum_pairs(size: tuple[int, int]) -> list[dict]:
     return pairs
 
 
-def _time(fn, repeats: int) -> tuple[float, object]:
-    times, out = [], None
+def _time(fn, repeats: int) -> tuple[float, float, object]:
+    """(median wall ms, median process CPU ms, last output) over ``repeats`` calls."""
+    wall, cpu, out = [], [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)) * 1e3, out
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)) * 1e3, float(np.median(cpu)) * 1e3, out
 
 
 def run_dvo(pair: dict, config: DvoConfig) -> np.ndarray:
@@ -90,34 +103,40 @@ def run_dvo(pair: dict, config: DvoConfig) -> np.ndarray:
     return ref.track(to_gray(pair["cur_rgb"])).T_cur_ref
 
 
-def bench(name: str, pairs: list[dict], repeats: int, config: DvoConfig) -> None:
-    rows: dict[str, list[tuple[float, float, float]]] = {"dvo": []}
-    for key in O3D_SETTINGS:
-        rows[key] = []
+def bench(name: str, pairs: list[dict], repeats: int, config: DvoConfig, sweep: tuple[float, ...] = ()) -> None:
+    """Interleaved per pair: DVO, then each Open3D setting (so load changes hit all alike)."""
+    settings = {key: (iters, None) for key, iters in O3D_SETTINGS.items()}
+    for ddm in sweep:
+        settings[f"o3d (20,10,5) gate {ddm:g} m"] = ((20, 10, 5), ddm)
+    rows: dict[str, list[tuple[float, float, float, float]]] = {"dvo": [], **{key: [] for key in settings}}
     for pair in pairs:
-        ms, T = _time(lambda pair=pair: run_dvo(pair, config), repeats)
-        rows["dvo"].append((ms, *pose_errors(T, pair["gt"])))
+        ms, cpu, T = _time(lambda pair=pair: run_dvo(pair, config), repeats)
+        rows["dvo"].append((ms, cpu, *pose_errors(T, pair["gt"])))
         if pair["cur_depth"] is None:
             continue
-        for key, iters in O3D_SETTINGS.items():
-            ms, (_, T) = _time(lambda pair=pair, iters=iters: open3d_odometry(
+        for key, (iters, ddm) in settings.items():
+            ms, cpu, (_, T) = _time(lambda pair=pair, iters=iters, ddm=ddm: open3d_odometry(
                 pair["ref_rgb"], pair["ref_depth"], pair["cur_rgb"], pair["cur_depth"], pair["K"],
-                pair["depth_max"], iters, depth_diff_max=pair["depth_diff_max"]), repeats)
-            rows[key].append((ms, *pose_errors(T, pair["gt"])))
+                pair["depth_max"], iters, depth_diff_max=pair["depth_diff_max"] if ddm is None else ddm), repeats)
+            rows[key].append((ms, cpu, *pose_errors(T, pair["gt"])))
     h, w = pairs[0]["ref_depth"].shape
     print(f"\n== {name}: {len(pairs)} pairs at {w}x{h} ==")
-    print(f"{'method':24s} {'ms/pair':>9s} {'t_err mean (mm)':>16s} {'t_err max':>10s} {'r_err mean (deg)':>17s}")
+    print(f"{'method':28s} {'ms/pair':>8s} {'cpu ms':>7s} {'t_err mean (mm)':>16s} {'t_err max':>10s} "
+          f"{'r_err mean (deg)':>17s} {'r_err max':>10s}")
     for key, vals in rows.items():
         if not vals:
             continue
         a = np.array(vals)
-        print(f"{key:24s} {np.median(a[:, 0]):9.2f} {1e3 * a[:, 1].mean():16.2f} {1e3 * a[:, 1].max():10.2f} "
-              f"{a[:, 2].mean():17.4f}")
+        print(f"{key:28s} {np.median(a[:, 0]):8.2f} {np.median(a[:, 1]):7.2f} {1e3 * a[:, 2].mean():16.2f} "
+              f"{1e3 * a[:, 2].max():10.2f} {a[:, 3].mean():17.4f} {a[:, 3].max():10.4f}")
     with_o3d = [i for i, p in enumerate(pairs) if p["cur_depth"] is not None]
-    dvo_ms = np.median([rows["dvo"][i][0] for i in with_o3d]) if with_o3d else float("nan")
-    for key in O3D_SETTINGS:
-        if rows[key]:
-            print(f"speed ratio {key} / dvo (same pairs): {np.median([r[0] for r in rows[key]]) / dvo_ms:.1f}x")
+    if not with_o3d:
+        return
+    dvo = np.array([rows["dvo"][i][:2] for i in with_o3d])
+    for key in settings:
+        o3d = np.array([r[:2] for r in rows[key]])
+        print(f"speed ratio {key} / dvo (same pairs): wall {np.median(o3d[:, 0]) / np.median(dvo[:, 0]):.1f}x, "
+              f"cpu {np.median(o3d[:, 1]) / np.median(dvo[:, 1]):.1f}x")
 
 
 def profile(pair: dict, config: DvoConfig, repeats: int) -> None:
@@ -137,14 +156,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", type=Path, default=default_cache_dir(), help="synthetic sequence cache root")
     parser.add_argument("--pixel-fraction", type=float, default=DvoConfig().pixel_fraction,
                         help="DvoConfig.pixel_fraction to benchmark")
+    parser.add_argument("--o3d-sweep", action="store_true",
+                        help="also run Open3D on the synthetic pairs with depth_diff_max 0.5, 1, 2 and 4 m")
+    parser.add_argument("--seq", default="00", help="synthetic sequence id (default 00)")
     args = parser.parse_args(argv)
     import open3d as o3d
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     config = DvoConfig(pixel_fraction=args.pixel_fraction)
     print(f"DvoConfig: {config}")
-    synth = synthetic_pairs(args.cache, args.frames)
-    bench("synthetic 00 (ground-truth depth)", synth, args.repeats, config)
+    synth = synthetic_pairs(args.cache, args.frames, args.seq)
+    bench(f"synthetic {args.seq} (ground-truth depth)", synth, args.repeats, config,
+          O3D_SWEEP if args.o3d_sweep else ())
     tum = tum_pairs((320, 240))
     if tum:
         bench("TUM fr1/xyz (Kinect depth)", tum, args.repeats, config)

@@ -13,7 +13,11 @@ Measures, each in a fresh child process (so peak memory is per run):
 The sequence is rendered once into the cache (``--cache``, default vo.data.synth.default_cache_dir());
 1000 frames take a few minutes on two cores. Results go to stdout and ``--json``.
 
-    .venv/bin/python tools/bench_run.py [--short 100] [--long 1000] [--model PATH] [--threads N] [--json FILE]
+    .venv/bin/python tools/bench_run.py [--short 100] [--long 1000] [--model PATH] [--threads N] [--repeats 3]
+        [--cache DIR] [--json FILE]
+
+Each row also gives the process CPU time per frame (less sensitive to other processes' load than
+frames/s).
 """
 
 from __future__ import annotations
@@ -51,11 +55,12 @@ def child(args: argparse.Namespace) -> None:
     config = load_config(RunConfig, None, overrides)
     depth = make_depth_source(args.depth, threads=args.threads)
     source = KittiOdometrySequence(args.cache, SEQ, camera=2, with_depth=depth.needs_gt_depth)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     result = run_pipeline(source, depth, config, progress=False)
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     out = {
         "depth": args.depth, "graph": args.graph, "frames": len(result.frames), "fps": result.fps, "wall_s": wall,
+        "cpu_ms_per_frame": 1000 * cpu / len(result.frames),
         "ms_per_frame": {k: 1000 * v / len(result.frames) for k, v in result.timings_s.items()},
         "keyframes": int(sum(f.is_keyframe for f in result.frames)),
         "dvo_failures": int(sum(not f.dvo_ok for f in result.frames)),
@@ -91,7 +96,7 @@ def _row(r: dict) -> str:
     extra = f"  ATE[sim3] {r['ate_sim3_m']:.3f} m / {r['path_m']:.0f} m" if "ate_sim3_m" in r else ""
     heap = f"  py-heap {r['python_heap_peak_mb']:.0f} MB" if "python_heap_peak_mb" in r else ""
     return (f"{Path(r['depth']).name:>12} graph={r['graph']!s:5} {r['frames']:>5} fr  {r['fps']:6.1f} fr/s  "
-            f"ms/frame: {stages}  peak RSS {r['peak_rss_mb']:.0f} MB{heap}{extra}")
+            f"cpu {r['cpu_ms_per_frame']:5.1f} ms/fr  ms/frame: {stages}  peak RSS {r['peak_rss_mb']:.0f} MB{heap}{extra}")
 
 
 def main() -> None:
@@ -102,6 +107,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="threads for OpenCV/onnxruntime (0: library default)")
     parser.add_argument("--cache", type=Path, help="synthetic cache root (default vo.data.synth.default_cache_dir())")
     parser.add_argument("--json", type=Path, help="also write the results here")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="runs of each short --depth gt configuration (graph on / off), interleaved (default 3)")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--depth", default="gt", help=argparse.SUPPRESS)
     parser.add_argument("--frames", type=int, default=100, help=argparse.SUPPRESS)
@@ -120,9 +127,11 @@ def main() -> None:
         from onnx_tiny import export_tiny_depth_model
 
         model = export_tiny_depth_model(Path(tempfile.mkdtemp(prefix="bench-run-")) / "tiny_untrained.onnx")
-    runs = [
-        measure(cache, "gt", args.short, args.threads),
-        measure(cache, "gt", args.short, args.threads, graph=False),
+    runs = []
+    for _ in range(args.repeats):  # interleaved, so that load from other processes hits both alike
+        runs.append(measure(cache, "gt", args.short, args.threads))
+        runs.append(measure(cache, "gt", args.short, args.threads, graph=False))
+    runs += [
         measure(cache, str(model), args.short, args.threads),
         measure(cache, "gt", args.long, args.threads),
         measure(cache, "gt", args.short, args.threads, tracemalloc=True),
@@ -132,7 +141,7 @@ def main() -> None:
           f"{os.cpu_count()} CPUs")
     for r in runs:
         print(_row(r))
-    short, long_ = runs[4], runs[5]
+    short, long_ = runs[-2], runs[-1]
     if "error" not in short and "error" not in long_:
         print(f"memory {args.short} -> {args.long} frames: peak RSS {short['peak_rss_mb']:.0f} -> "
               f"{long_['peak_rss_mb']:.0f} MB, Python heap peak {short['python_heap_peak_mb']:.1f} -> "

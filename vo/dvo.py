@@ -56,9 +56,11 @@ class DvoConfig:
         levels: pyramid levels (5 at 416x128 goes down to 26x8); fewer are used if the image is
             too small for them (a level needs at least ``min_level_size`` pixels per side).
         max_iterations: Gauss-Newton iterations per level (at most).
-        convergence: a level stops when the update is below this, measured as
+        convergence: the finest level stops when the update is below this, measured as
             ``max(|omega|, |v| * mean inverse depth)`` (radians; ``|v| / depth`` is the parallax
             angle the translation step causes, so the test is independent of the depth unit).
+            Level ``l`` uses ``convergence * 2^l``: the same fraction of its (2^l times wider)
+            pixel, since the finer levels refine what it leaves.
         huber_delta: Huber threshold on the residual in intensity units (0..255); <= 0 means plain
             least squares.
         min_in_view: the fraction of the used reference pixels that must land inside the current
@@ -117,7 +119,11 @@ class DvoResult:
 
 @dataclass
 class _Level:
-    """Per-level precomputation on the reference (pixel lists padded to ``_REMAP_COLUMNS``)."""
+    """Per-level precomputation on the reference (pixel lists padded to ``_REMAP_COLUMNS``).
+
+    Padding pixels have ``points = 0`` (so they project behind the camera and are never in view),
+    zero inverse depth and zero Jacobian.
+    """
 
     fx: float
     fy: float
@@ -126,12 +132,10 @@ class _Level:
     width: int
     height: int
     count: int  # real (unpadded) pixels
-    points: np.ndarray = field(repr=False)  # (3, Np) float32 normalised (x, y, 1)
+    points: np.ndarray = field(repr=False)  # (3, Np) float32 normalised (x, y, 1), 0 for padding
     inv_depth: np.ndarray = field(repr=False)  # (Np,) float32, 0 for padding
     intensity: np.ndarray = field(repr=False)  # (Np,) float32 reference intensity
-    jacobian: np.ndarray = field(repr=False)  # (Np, 6) float32 d r / d xi, columns (omega, v)
-    jacobian_t: np.ndarray = field(repr=False)  # (6, Np) contiguous transpose
-    real: np.ndarray = field(repr=False)  # (Np,) bool, False for padding
+    jacobian_t: np.ndarray = field(repr=False)  # (6, Np) float32 d r / d xi, rows (omega, v)
     mean_inv_depth: float
 
 
@@ -141,6 +145,7 @@ class _Evaluation:
     weights: np.ndarray  # (Np,) float32 robust weight x validity
     valid: int
     cost: float  # mean robust cost over valid pixels
+    normal: tuple[np.ndarray, np.ndarray] | None = None  # (J^T W J, J^T W r), once computed
 
 
 def _as_gray(image: np.ndarray, name: str) -> np.ndarray:
@@ -165,16 +170,12 @@ def _usable_levels(shape: tuple[int, int], config: DvoConfig) -> int:
 def _build_level(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: DvoConfig) -> _Level:
     H, W = gray.shape
     fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
-    gx = np.zeros_like(gray)
-    gy = np.zeros_like(gray)
-    # Central differences [-1/2, 0, 1/2], as in the official DDVO; the 1-pixel border is unused.
-    gx[:, 1:-1] = 0.5 * (gray[:, 2:] - gray[:, :-2])
-    gy[1:-1, :] = 0.5 * (gray[2:, :] - gray[:-2, :])
+    # Central differences [-1/2, 0, 1/2], as in the official DDVO, on the interior only (the
+    # 1-pixel border is unused).
+    gx = 0.5 * (gray[1:-1, 2:] - gray[1:-1, :-2])
+    gy = 0.5 * (gray[2:, 1:-1] - gray[:-2, 1:-1])
     mag = np.abs(gx) + np.abs(gy)
-    usable = depth > 0
-    usable[0, :] = usable[-1, :] = False
-    usable[:, 0] = usable[:, -1] = False
-    usable &= mag > 0
+    usable = (depth[1:-1, 1:-1] > 0) & (mag > 0)
     idx = np.flatnonzero(usable)
     keep = int(np.ceil(config.pixel_fraction * idx.size))
     if 0 < keep < idx.size and keep >= config.min_pixels:
@@ -182,35 +183,32 @@ def _build_level(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: Dvo
         idx = np.sort(idx[part])
     n = idx.size
     n_pad = max(_REMAP_COLUMNS, -(-n // _REMAP_COLUMNS) * _REMAP_COLUMNS)
-    v_pix, u_pix = np.divmod(idx, W)
-    x = np.zeros(n_pad, np.float32)
-    y = np.zeros(n_pad, np.float32)
+    v_in, u_in = np.divmod(idx, W - 2)
+    full = (v_in + 1) * W + (u_in + 1)  # index into the full image
+    points = np.zeros((3, n_pad), np.float32)
+    x, y = points[0, :n], points[1, :n]
+    x[:] = (u_in + 1 - cx) / fx
+    y[:] = (v_in + 1 - cy) / fy
+    points[2, :n] = 1.0
     rho = np.zeros(n_pad, np.float32)
-    x[:n] = (u_pix - cx) / fx
-    y[:n] = (v_pix - cy) / fy
-    rho[:n] = 1.0 / depth.ravel()[idx]
-    ix = np.zeros(n_pad, np.float32)
-    iy = np.zeros(n_pad, np.float32)
-    ix[:n] = gx.ravel()[idx] * fx
-    iy[:n] = gy.ravel()[idx] * fy
+    rho[:n] = 1.0 / depth.ravel()[full]
+    r = rho[:n]
+    ix = gx.ravel()[idx] * np.float32(fx)
+    iy = gy.ravel()[idx] * np.float32(fy)
     # Warp Jacobian at the identity w.r.t. xi = (omega, v) in normalised coordinates (paper
     # eq. 12), times the image gradient in those coordinates (pixel gradient x focal length).
-    jac = np.empty((n_pad, 6), np.float32)
-    jac[:, 0] = -ix * x * y - iy * (1.0 + y * y)
-    jac[:, 1] = ix * (1.0 + x * x) + iy * x * y
-    jac[:, 2] = -ix * y + iy * x
-    jac[:, 3] = ix * rho
-    jac[:, 4] = iy * rho
-    jac[:, 5] = -(ix * x + iy * y) * rho
+    jac_t = np.zeros((6, n_pad), np.float32)
+    jac_t[0, :n] = -ix * x * y - iy * (1.0 + y * y)
+    jac_t[1, :n] = ix * (1.0 + x * x) + iy * x * y
+    jac_t[2, :n] = -ix * y + iy * x
+    jac_t[3, :n] = ix * r
+    jac_t[4, :n] = iy * r
+    jac_t[5, :n] = -(ix * x + iy * y) * r
     intensity = np.zeros(n_pad, np.float32)
-    intensity[:n] = gray.ravel()[idx]
-    real = np.zeros(n_pad, bool)
-    real[:n] = True
+    intensity[:n] = gray.ravel()[full]
     return _Level(
-        fx=fx, fy=fy, cx=cx, cy=cy, width=W, height=H, count=n,
-        points=np.stack([x, y, np.ones_like(x)]), inv_depth=rho, intensity=intensity,
-        jacobian=jac, jacobian_t=np.ascontiguousarray(jac.T), real=real,
-        mean_inv_depth=float(rho[:n].mean()) if n else 0.0,
+        fx=fx, fy=fy, cx=cx, cy=cy, width=W, height=H, count=n, points=points, inv_depth=rho,
+        intensity=intensity, jacobian_t=jac_t, mean_inv_depth=float(r.mean()) if n else 0.0,
     )
 
 
@@ -240,12 +238,15 @@ class DvoReference:
             for i in range(self.num_levels)
         ]
 
-    def track(self, gray_cur: np.ndarray, T_init: np.ndarray | None = None) -> DvoResult:
+    def track(self, gray_cur: np.ndarray, T_init: np.ndarray | None = None, *, finest_level: int = 0) -> DvoResult:
         """Estimate ``T_cur_ref`` of a current image (same size and intrinsics as the reference).
 
         Args:
             gray_cur: (H, W) uint8 or float32 image, 0..255.
             T_init: initial ``T_cur_ref`` (identity if None).
+            finest_level: stop after this pyramid level (0 = full size). A coarser stop is a
+                cheaper, less precise measurement; its information, in-view fraction and
+                photometric error are those of that level.
         """
         cur = _as_gray(gray_cur, "current image")
         if cur.shape != self.shape:
@@ -253,6 +254,8 @@ class DvoReference:
         T0 = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
         if T0.shape != (4, 4) or not np.all(np.isfinite(T0)):
             raise ValueError("T_init must be a finite 4x4 transform")
+        if not 0 <= finest_level < self.num_levels:
+            raise ValueError(f"finest_level must be in 0..{self.num_levels - 1}, got {finest_level}")
         images = image_pyramid(cur, self.num_levels)
         cfg = self.config
         T = T0.copy()
@@ -261,70 +264,85 @@ class DvoReference:
         T[:3, :3] = orthonormalize(T[:3, :3])
         iterations = 0
         final: _Evaluation | None = None
-        for level in range(self.num_levels - 1, -1, -1):
+        for level in range(self.num_levels - 1, finest_level - 1, -1):
             lvl = self.levels[level]
             if lvl.count < cfg.min_pixels:
                 continue
+            # The same fraction of a pixel at every level: a pixel spans 2^level finest pixels.
+            threshold = cfg.convergence * 2.0**level
+            min_valid = max(cfg.min_pixels, cfg.min_in_view * lvl.count)
             best_T, best = T, None
             for it in range(cfg.max_iterations + 1):
                 ev = self._evaluate(lvl, images[level], T)
-                if ev.valid < max(cfg.min_pixels, cfg.min_in_view * lvl.count) or (
-                    best is not None and ev.cost > best.cost
-                ):
+                if ev.valid < min_valid or (best is not None and ev.cost > best.cost):
                     T = best_T
                     break
                 best_T, best = T, ev
                 if it == cfg.max_iterations:
                     break
-                xi = self._solve(lvl, ev)
+                self._normal_equations(lvl, ev)
+                xi = self._solve(ev)
                 if xi is None:
                     break
                 iterations += 1
                 T = T @ se3_exp(-xi)
-                if max(np.linalg.norm(xi[:3]), np.linalg.norm(xi[3:]) * lvl.mean_inv_depth) < cfg.convergence:
+                if max(np.linalg.norm(xi[:3]), np.linalg.norm(xi[3:]) * lvl.mean_inv_depth) < threshold:
                     best_T = T
                     break
             T = best_T
-            if level == 0:
+            if level == finest_level:
                 final = best
-        return self._result(T0, T, final, iterations)
+        return self._result(self.levels[finest_level], T0, T, final, iterations)
 
     def _evaluate(self, lvl: _Level, image: np.ndarray, T: np.ndarray) -> _Evaluation:
         R = T[:3, :3].astype(np.float32)
         t = T[:3, 3].astype(np.float32)
-        q = R @ lvl.points + t[:, None] * lvl.inv_depth  # paper eq. 9, up to the 1/d factor
+        q = R @ lvl.points
+        q += np.outer(t, lvl.inv_depth)  # paper eq. 9, up to the 1/d factor
         z = q[2]
-        front = lvl.real & (z > 1e-6)
-        inv_z = np.where(front, 1.0 / np.where(front, z, 1.0), 0.0).astype(np.float32)
-        u = lvl.fx * q[0] * inv_z + lvl.cx
-        v = lvl.fy * q[1] * inv_z + lvl.cy
-        inside = front & (u >= 0) & (u <= lvl.width - 1) & (v >= 0) & (v <= lvl.height - 1)
+        front = z > 1e-6  # padding has q = 0
+        inv_z = np.float32(1.0) / np.maximum(z, np.float32(1e-6))
+        u = q[0] * inv_z
+        u *= np.float32(lvl.fx)
+        u += np.float32(lvl.cx)
+        v = q[1] * inv_z
+        v *= np.float32(lvl.fy)
+        v += np.float32(lvl.cy)
         shape = (-1, _REMAP_COLUMNS)
+        # NaN border: a sample that needs a pixel outside the image (it left the view) is NaN.
         warped = cv2.remap(
-            image, u.reshape(shape), v.reshape(shape), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+            image, u.reshape(shape), v.reshape(shape), cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"),
         ).ravel()
-        residual = np.where(inside, warped - lvl.intensity, 0.0).astype(np.float32)
+        residual = warped - lvl.intensity
+        inside = np.isfinite(residual)
+        inside &= front
+        residual[~inside] = 0.0
         valid = int(np.count_nonzero(inside))
         abs_r = np.abs(residual)
-        delta = self.config.huber_delta
+        delta = np.float32(self.config.huber_delta)
         if delta > 0:
-            weights = np.where(abs_r <= delta, 1.0, delta / np.maximum(abs_r, 1e-12)).astype(np.float32)
-            loss = np.where(abs_r <= delta, 0.5 * residual**2, delta * (abs_r - 0.5 * delta))
+            weights = delta / np.maximum(abs_r, delta)
+            clipped = np.minimum(abs_r, delta)
+            abs_r -= np.float32(0.5) * clipped
+            loss_sum = float(np.dot(clipped, abs_r))  # Huber: r^2/2 inside delta, delta(|r| - delta/2) beyond
         else:
             weights = np.ones_like(residual)
-            loss = 0.5 * residual**2
+            loss_sum = 0.5 * float(np.dot(residual, residual))
         weights *= inside
-        cost = float(np.sum(loss, where=inside) / valid) if valid else np.inf
+        cost = loss_sum / valid if valid else np.inf
         return _Evaluation(residual=residual, weights=weights, valid=valid, cost=cost)
 
-    def _weighted_normal_equations(self, lvl: _Level, ev: _Evaluation) -> tuple[np.ndarray, np.ndarray]:
-        jw = lvl.jacobian_t * ev.weights
-        H = (jw @ lvl.jacobian).astype(np.float64)
-        g = (jw @ ev.residual).astype(np.float64)
-        return H, g
+    @staticmethod
+    def _normal_equations(lvl: _Level, ev: _Evaluation) -> tuple[np.ndarray, np.ndarray]:
+        """``(J^T W J, J^T W r)`` in float64, cached on the evaluation."""
+        if ev.normal is None:
+            jw = lvl.jacobian_t * ev.weights
+            ev.normal = (jw @ lvl.jacobian_t.T).astype(np.float64), (jw @ ev.residual).astype(np.float64)
+        return ev.normal
 
-    def _solve(self, lvl: _Level, ev: _Evaluation) -> np.ndarray | None:
-        H, g = self._weighted_normal_equations(lvl, ev)
+    def _solve(self, ev: _Evaluation) -> np.ndarray | None:
+        H, g = ev.normal
         try:
             L = np.linalg.cholesky(H)
         except np.linalg.LinAlgError:
@@ -333,11 +351,11 @@ class DvoReference:
         d = np.diag(L)
         if not np.all(np.isfinite(L)) or (d.max() / d.min()) ** 2 > self.config.max_condition:
             return None
-        xi = np.linalg.solve(L.T, np.linalg.solve(L, g))
+        xi = np.linalg.solve(H, g)
         return xi if np.all(np.isfinite(xi)) else None
 
-    def _result(self, T0: np.ndarray, T: np.ndarray, final: _Evaluation | None, iterations: int) -> DvoResult:
-        lvl = self.levels[0]
+    def _result(self, lvl: _Level, T0: np.ndarray, T: np.ndarray, final: _Evaluation | None,
+                iterations: int) -> DvoResult:
         failed = DvoResult(
             T_cur_ref=T0, information=np.zeros((6, 6)), in_view_fraction=0.0,
             photometric_error=float("inf"), success=False, iterations=iterations,
@@ -349,9 +367,8 @@ class DvoReference:
         in_view = final.valid / lvl.count
         inside = final.weights > 0
         photometric = float(np.mean(np.abs(final.residual[inside]))) if final.valid else float("inf")
-        H, _ = self._weighted_normal_equations(lvl, final)
-        w_sum = float(final.weights.sum())
-        sigma2 = float(np.sum(final.weights * final.residual**2) / w_sum) if w_sum > 0 else 0.0
+        H, _ = self._normal_equations(lvl, final)
+        sigma2 = _residual_variance(final)
         ok = (
             in_view >= self.config.min_in_view
             and np.all(np.isfinite(T))
@@ -368,6 +385,12 @@ class DvoReference:
             T_cur_ref=T, information=H / sigma2, in_view_fraction=float(in_view),
             photometric_error=photometric, success=True, iterations=iterations,
         )
+
+
+def _residual_variance(ev: _Evaluation) -> float:
+    """Weighted mean squared residual ``sum w r^2 / sum w`` of the in-view pixels (0 if none)."""
+    w_sum = float(ev.weights.sum())
+    return float(np.dot(ev.weights, ev.residual**2) / w_sum) if w_sum > 0 else 0.0
 
 
 def _well_conditioned(H: np.ndarray, max_condition: float) -> bool:

@@ -125,7 +125,9 @@ class RunResult:
         working_size: (width, height) tracking ran at.
         K: intrinsics at the working size.
         depth_metric: whether the depth source gave metres.
-        map: the keyframe map placed with the final poses, or None when disabled.
+        map: the keyframe map, or None when disabled: the last ``tracking.map_keyframes``
+            keyframes placed with the final poses, older ones with the graph's online estimate
+            when they left the tracker's store (voxel-downsampled and capped either way).
     """
 
     frames: list[TrackedFrame]
@@ -190,6 +192,7 @@ def run_pipeline(
     limit = config.max_frames or None
     total = len(source) if limit is None else min(limit, len(source)) if len(source) else limit
     kmap: KeyframeMap | None = None
+    final_map: KeyframeMap | None = None
     tracker: Tracker | None = None
     K_work: np.ndarray | None = None
     frames: list[TrackedFrame] = []
@@ -215,9 +218,12 @@ def run_pipeline(
             if tracker is None:
                 K_work = work.K
                 graph = PoseGraph(config.graph) if config.graph.enabled else None
-                tracker = Tracker(K_work, config.tracking, None if graph is None else _TimedGraph(graph, timer))
                 depth_metric = depth.metric
                 voxel = _map_voxel_size(config, depth.depth)
+                if config.map.enabled:
+                    final_map = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
+                tracker = Tracker(K_work, config.tracking, None if graph is None else _TimedGraph(graph, timer),
+                                  point_map=final_map)
                 if config.map.enabled and observer is not None:
                     kmap = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
                 if observer is not None and source.gt is not None:
@@ -244,9 +250,7 @@ def run_pipeline(
         raise DataError("the source yielded no frames")
     with timer("graph"):
         final = tracker.finish()
-    final_map = None
-    if config.map.enabled:
-        final_map = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
+    if final_map is not None:
         final_map.add(*tracker.keyframe_points(final))
     est = _trajectory([final[f.index] for f in frames], frames)
     raw = _trajectory([f.T_world_cam for f in frames], frames)

@@ -16,7 +16,7 @@ first frame at the identity; :attr:`TrackedFrame.T_world_cam` is the raw (unsmoo
 from __future__ import annotations
 
 import logging
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,6 +24,7 @@ import numpy as np
 from vo.dvo import DvoConfig, DvoReference, DvoResult
 from vo.geometry import orthonormalize, rotation_angle_deg, se3_inverse, strided_intrinsics, unproject
 from vo.graph import PoseGraph
+from vo.keyframe_map import KeyframeMap
 from vo.scale import align_depth_scale, ground_plane_height
 
 logger = logging.getLogger(__name__)
@@ -43,6 +44,11 @@ class TrackingConfig:
         extra_keyframes: how many older keyframes each frame is also tracked against; each
             success is one more graph measurement (redundancy for smoothing). Costs one DVO
             solve per frame and older keyframe.
+        extra_finest_level: the pyramid level those extra solves stop at (0 = full size). They
+            start from the pose just tracked, composed with the keyframe poses, so the coarse
+            levels converge at once; stopping at level 1 costs about a quarter of a full-size
+            solve, and the graph weights the coarser measurement by its own (smaller)
+            information.
         lost_after: consecutive DVO failures after which the current frame becomes a keyframe at
             its motion-model pose.
         motion_information: information (per twist component, isotropic, before the graph's
@@ -54,6 +60,11 @@ class TrackingConfig:
         scale_min_pixels: fewest co-visible pixels for a keyframe scale alignment; with fewer the
             previous keyframe's factor is reused.
         map_stride: pixel subsampling of the keyframe points kept for the map / viewer.
+        map_keyframes: how many of the most recent keyframes keep their points in camera
+            coordinates (so :meth:`Tracker.keyframe_points` can place them with final poses);
+            an older keyframe's points are placed with the graph's estimate at that moment and
+            handed to the tracker's ``point_map`` (or dropped without one), so memory stays
+            bounded on long sequences.
     """
 
     dvo: DvoConfig = field(default_factory=DvoConfig)
@@ -61,11 +72,13 @@ class TrackingConfig:
     keyframe_translation: float = 0.1
     keyframe_rotation_deg: float = 5.0
     extra_keyframes: int = 1
+    extra_finest_level: int = 0
     lost_after: int = 2
     motion_information: float = 1.0
     camera_height: float | None = None
     scale_min_pixels: int = 100
     map_stride: int = 8
+    map_keyframes: int = 30
 
 
 @dataclass(frozen=True)
@@ -110,14 +123,18 @@ class Tracker:
         K: 3x3 intrinsics of the images passed to :meth:`track`.
         config: tracking settings.
         graph: pose graph fed with every measurement (None: no smoothing).
+        point_map: bounded map that receives the points of keyframes older than the last
+            ``config.map_keyframes`` (None: they are dropped).
     """
 
-    def __init__(self, K: np.ndarray, config: TrackingConfig = TrackingConfig(), graph: PoseGraph | None = None):
+    def __init__(self, K: np.ndarray, config: TrackingConfig = TrackingConfig(), graph: PoseGraph | None = None,
+                 *, point_map: KeyframeMap | None = None):
         self.K = np.asarray(K, dtype=np.float64)
         self.config = config
         self.graph = graph
+        self.point_map = point_map
         self._keyframes: deque[_Keyframe] = deque(maxlen=1 + max(0, config.extra_keyframes))
-        self._map: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._map: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._poses: dict[int, np.ndarray] = {}
         self._prev: list[tuple[int, np.ndarray]] = []  # last two (index, T_world_cam)
         self._failures = 0
@@ -184,12 +201,13 @@ class Tracker:
     def keyframe_points(
         self, poses: dict[int, np.ndarray] | None = None, *, last: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Points of the keyframes in world coordinates and their colours.
+        """Points of the retained keyframes (the last ``config.map_keyframes``) in world
+        coordinates and their colours.
 
         Args:
             poses: ``T_world_cam`` per frame index to place the keyframes with (e.g. the result
                 of :meth:`finish`); the raw poses by default.
-            last: only the ``last`` most recent keyframes (all by default).
+            last: only the ``last`` most recent keyframes (all retained ones by default).
 
         Returns:
             ((N, 3) float32 world points, (N, 3) uint8 RGB colours).
@@ -198,14 +216,10 @@ class Tracker:
         items = list(self._map.items())
         if last is not None:
             items = items[-last:]
-        pts, cols = [], []
-        for i, (p, c) in items:
-            T = poses.get(i, self._poses[i])
-            pts.append((p @ T[:3, :3].T.astype(np.float32)) + T[:3, 3].astype(np.float32))
-            cols.append(c)
+        pts = [_to_world(p, poses.get(i, self._poses[i])) for i, (p, _) in items]
         if not pts:
             return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
-        return np.concatenate(pts), np.concatenate(cols)
+        return np.concatenate(pts), np.concatenate([c for _, (_, c) in items])
 
     def _first_frame(self, index: int, timestamp: float, gray: np.ndarray, depth: np.ndarray,
                      colour: np.ndarray | None) -> TrackedFrame:
@@ -251,7 +265,8 @@ class Tracker:
         if self.graph is None:
             return
         for kf in list(self._keyframes)[:-1]:
-            result = kf.reference.track(gray, se3_inverse(T_world_cur) @ kf.T_world_cam)
+            level = min(self.config.extra_finest_level, kf.reference.num_levels - 1)
+            result = kf.reference.track(gray, se3_inverse(T_world_cur) @ kf.T_world_cam, finest_level=level)
             if result.success:
                 self.graph.add_between(index, kf.index, result.T_cur_ref, result.information)
 
@@ -299,6 +314,11 @@ class Tracker:
             reference=DvoReference(gray, d, self.K, self.config.dvo),
         ))
         self._map[index] = self._subsample_points(gray, d, colour)
+        while len(self._map) > max(1, self.config.map_keyframes):
+            old, (p, c) = self._map.popitem(last=False)
+            if self.point_map is not None:
+                T = self.graph.estimate(old) if self.graph is not None else self._poses[old]
+                self.point_map.add(_to_world(p, T), c)
         self._last_scale = scale
 
     def _subsample_points(self, gray: np.ndarray, depth: np.ndarray,
@@ -313,3 +333,8 @@ class Tracker:
             g = np.clip(np.asarray(gray)[::s, ::s], 0, 255).astype(np.uint8).ravel()
             cols = np.repeat(g[:, None], 3, axis=1)
         return pts[valid].astype(np.float32), cols[valid].astype(np.uint8)
+
+
+def _to_world(points_cam: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 camera points placed with a 4x4 pose."""
+    return points_cam @ T_world_cam[:3, :3].T.astype(np.float32) + T_world_cam[:3, 3].astype(np.float32)

@@ -24,7 +24,7 @@ tracking:  # keyframes, motion model, scale (``vo.tracking.TrackingConfig``).
   dvo:  # solver settings.
     levels: 5  # pyramid levels (5 at 416x128 goes down to 26x8); fewer are used if the image is too small for them (a level needs at least ``min_level_size`` pixels per side).
     max_iterations: 30  # Gauss-Newton iterations per level (at most).
-    convergence: 1e-05  # a level stops when the update is below this, measured as ``max(|omega|, |v| * mean inverse depth)`` (radians; ``|v| / depth`` is the parallax angle the translation step causes, so the test is independent of the depth unit).
+    convergence: 1e-05  # the finest level stops when the update is below this, measured as ``max(|omega|, |v| * mean inverse depth)`` (radians; ``|v| / depth`` is the parallax angle the translation step causes, so the test is independent of the depth unit). Level ``l`` uses ``convergence * 2^l``: the same fraction of its (2^l times wider) pixel, since the finer levels refine what it leaves.
     huber_delta: 10.0  # Huber threshold on the residual in intensity units (0..255); <= 0 means plain least squares.
     min_in_view: 0.3  # the fraction of the used reference pixels that must land inside the current image (at the finest level) for a successful result; coarser levels below it are skipped.
     pixel_fraction: 0.5  # fraction of the valid reference pixels used per level, those with the largest gradient magnitude (1.0 = every valid pixel with a non-zero gradient).
@@ -36,11 +36,13 @@ tracking:  # keyframes, motion model, scale (``vo.tracking.TrackingConfig``).
   keyframe_translation: 0.1  # new keyframe when the translation from the keyframe exceeds this fraction of the keyframe's median depth.
   keyframe_rotation_deg: 5.0  # new keyframe when the rotation from the keyframe exceeds this.
   extra_keyframes: 1  # how many older keyframes each frame is also tracked against; each success is one more graph measurement (redundancy for smoothing). Costs one DVO solve per frame and older keyframe.
+  extra_finest_level: 0  # the pyramid level those extra solves stop at (0 = full size). They start from the pose just tracked, composed with the keyframe poses, so their coarse levels converge at once. A coarser stop is cheaper (level 1: about a quarter of the full-size cost) but measurably less precise: on synthetic sequences level-1 extra edges made smoothing worse than none on some sequences.
   lost_after: 2  # consecutive DVO failures after which the current frame becomes a keyframe at its motion-model pose.
   motion_information: 1.0  # information (per twist component, isotropic, before the graph's ``information_scale``) of the motion-model measurement that links a failed frame to the previous one in the graph: weak, it only keeps the graph determined.
   camera_height: null  # camera height above the ground in metres; when set, every keyframe's depth is scaled to metres with the ground plane (falling back to keyframe alignment where no plane is found).
   scale_min_pixels: 100  # fewest co-visible pixels for a keyframe scale alignment; with fewer the previous keyframe's factor is reused.
   map_stride: 8  # pixel subsampling of the keyframe points kept for the map / viewer.
+  map_keyframes: 30  # how many of the most recent keyframes keep their points in camera coordinates (placed with the final poses at the end); older keyframes' points are placed with the graph's estimate at that moment and go into the capped map (``map.max_points``), so memory stays bounded on long sequences.
 graph:  # pose-graph smoothing (``vo.graph.GraphConfig``).
   enabled: true  # False turns the graph into a pass-through (estimates = initial guesses).
   robust_kernel: huber  # "huber", "cauchy" or "none" (plain Gaussian).

@@ -17,7 +17,7 @@ from pathlib import Path
 def main(argv: list[str] | None = None) -> int:
     from training.config import load_train_config
     from training.data import TripletDataset
-    from training.data.build import prepare_from_config
+    from training.data.build import check_data_config, prepare_from_config
 
     parser = argparse.ArgumentParser(prog="vo-prepare", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -28,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_intermixed_args(argv)
     cfg = load_train_config(args.config, args.overrides)
     data = cfg.data if args.cache is None else dataclasses.replace(cfg.data, cache_dir=str(args.cache))
+    check_data_config(data, config=str(args.config), command="vo-prepare")
     cache = prepare_from_config(data, progress=not args.no_progress)
     dataset = TripletDataset(cache)
     print(f"{cache}: {len(dataset.clips)} clips, {len(dataset)} triplets of {dataset.size_hw[1]}x{dataset.size_hw[0]}")

@@ -1,6 +1,9 @@
 """``vo-train``: train the Depth-CNN with one of the paper's configurations.
 
-    vo-train --config training/configs/ddvo.yaml --out runs/ddvo data.root=/data/kitti_raw ...
+    vo-train --config training/configs/posecnn.yaml --out runs/synthetic_posecnn \
+        data.source=synthetic data.val_sequence=99 model.width=0.25 schedule.epochs=2   # no dataset needed
+    vo-train --config training/configs/posecnn.yaml --out runs/posecnn \
+        data.root=/data/kitti_raw data.eigen_test_split=../shared/data/splits/eigen_test_files.txt
     vo-train --out runs/ddvo --resume                  # after a crash or kill -9: continues exactly
     torchrun --nproc_per_node=4 -m training.cli_train --config ... --out ...   # multi-GPU / multi-node
 """
@@ -34,6 +37,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from training.config import load_train_config
+    from training.data.build import check_data_config
     from training.trainer import train
 
     args = _parser().parse_intermixed_args(argv)
@@ -47,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         if not saved.is_file():
             raise ConfigError(f"{saved}: no saved config to resume from; pass --config")
         cfg = load_train_config(saved, args.overrides, base=yaml.safe_load(saved.read_text())["config"])
+    check_data_config(cfg.data, config=str(args.config or out / "config.yaml"))
     if args.deterministic:
         cfg = dataclasses.replace(cfg, schedule=dataclasses.replace(cfg.schedule, deterministic=True))
     summary = train(cfg, out, resume=args.resume, progress=not args.no_progress)

@@ -39,8 +39,8 @@ class DataConfig:
     min_flow_px: float = 1.0  # static-frame removal: drop frames with mean Farneback flow under this (pixels)
     cache_dir: str = ""  # prepared triplets; empty = <out>/../prepared/<source>-<settings hash>
     flip: bool = True  # random horizontal flip of whole triplets (cx adjusted)
-    val_sequence: str = ""  # synthetic id (50..99, not in sequences) held out for validation; empty = no validation
-    val_frames: int = 40  # frames of the validation world
+    val_sequence: str = ""  # held-out synthetic id (50..99, not in sequences) for validation; empty = none (see validation_root)
+    val_frames: int = 40  # frames of the validation world (N - 4 five-frame snippets)
 
 
 @dataclass(frozen=True)

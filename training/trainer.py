@@ -46,7 +46,7 @@ from training.checkpoint import (
 )
 from training.config import TrainConfig
 from training.data import TripletDataset, epoch_order, shard
-from training.data.build import cache_dir_for, prepare_from_config, synthetic_root
+from training.data.build import cache_dir_for, check_data_config, prepare_from_config, validation_root
 from training.distributed import (
     DistContext,
     all_gather_strings,
@@ -106,7 +106,8 @@ def configure_determinism(enabled: bool, device: torch.device) -> None:
 
 
 def check_config(cfg: TrainConfig) -> None:
-    """Refuse combinations that cannot train, before any data is prepared."""
+    """Refuse combinations that cannot train, before any data is prepared (data keys: ``check_data_config``)."""
+    check_data_config(cfg.data)
     if cfg.model.pose == "hybrid" and not cfg.model.init_checkpoint:
         raise ConfigError("model.pose=hybrid starts from a trained Pose-CNN: set model.init_checkpoint to a posecnn checkpoint")
     if cfg.model.init_checkpoint and not Path(cfg.model.init_checkpoint).is_file():
@@ -340,7 +341,7 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
         save_run_config(out_dir, cfg)
         logger = RunLogger(out_dir, step)
         if cfg.data.val_sequence:
-            vset = load_validation_set(synthetic_root(cfg.data), cfg.data.val_sequence, frames=cfg.data.val_frames,
+            vset = load_validation_set(validation_root(cfg.data), cfg.data.val_sequence, frames=cfg.data.val_frames,
                                        width=cfg.data.width, height=cfg.data.height)
     depth_net.train()
     strategy.train()

@@ -1,10 +1,16 @@
-"""Periodic validation on a held-out synthetic world: depth metrics and snippet ATE.
+"""Periodic validation on a held-out synthetic world: depth metrics and 5-frame snippet ATE.
 
 Depth: every frame's raw inverse depth at the training size against the world's ground-truth
-``depth_2`` with the Eigen protocol (:mod:`training.depth_eval`, median scaling). Pose: the pose
-strategy's two poses of each triplet (I1, I2, I3) form a 3-frame snippet, scored by
-:func:`vo.eval.snippet.snippet_ate_of_snippets` (SfMLearner-style snippet ATE, one scale per
-snippet). Both need no training data: the world is rendered for validation only.
+``depth_2`` with the Eigen protocol (:mod:`training.depth_eval`, median scaling).
+
+Pose: the 5-frame snippet ATE of the paper's supplement (Table 1, after SfMLearner;
+:func:`vo.eval.snippet.snippet_ate_of_snippets`, one scale per snippet). The poses are the run's
+own pose strategy (Pose-CNN, DDVO on the predicted depth, or both), applied to every triplet
+(t-1, t, t+1) of the world as in training; a snippet t-2 .. t+2 is chained outwards from its
+middle frame t from the triplets centred at t-1, t and t+1:
+``T_t_(t-2) = T_t_(t-1) T_(t-1)_(t-2)`` with ``T_t_(t-1) = T_(t-1)_t^-1`` from the triplet at t
+and ``T_(t-1)_(t-2)`` from the triplet at t-1 (likewise forwards). Every pose comes from adjacent
+frames, the motion the Pose-CNN was trained on. The world is rendered for validation only.
 """
 
 from __future__ import annotations
@@ -16,11 +22,11 @@ import torch
 
 from training.depth_eval import DepthMetrics, evaluate_image
 from training.losses import normalize_inverse_depth
-from training.model import LossConfig, PoseStrategy, predict_triplet_inverse_depth
+from training.model import LossConfig, PoseStrategy
 from training.nets.depth import DepthNet, normalize_input
 from vo.data.images import to_rgb
 from vo.data.kitti import KittiOdometrySequence
-from vo.eval.snippet import snippet_ate_of_snippets
+from vo.eval.snippet import SNIPPET_LENGTH, snippet_ate_of_snippets
 from vo.trajectory_io import Trajectory
 
 
@@ -49,10 +55,64 @@ def load_validation_set(root, seq: str, *, frames: int, width: int, height: int)
     )
 
 
+def chain_snippets(T_src_ref: np.ndarray, frame_ids: np.ndarray,
+                   length: int = SNIPPET_LENGTH) -> list[tuple[int, np.ndarray]]:
+    """Snippets of ``length`` (odd) consecutive frames chained from per-triplet poses.
+
+    Args:
+        T_src_ref: (N-2, 2, 4, 4) for the triplets centred at frames 1..N-2 of an N-frame
+            sequence: ``[c-1, 0]`` is ``T_(c-1)_c`` and ``[c-1, 1]`` is ``T_(c+1)_c`` (the strategy's
+            output: the sources I1, I3 against the reference I2 = frame c).
+        frame_ids: (N,) frame ids of the sequence.
+
+    Returns:
+        ``(first_frame_id, T (length, 4, 4))`` per window (stride 1), the poses in the middle
+        frame's camera (``T_middle_k``), for :func:`vo.eval.snippet.snippet_ate_of_snippets`.
+    """
+    if length < 3 or length % 2 == 0:
+        raise ValueError(f"snippet length must be odd and at least 3, got {length}")
+    T = np.asarray(T_src_ref, dtype=np.float64)
+    T_ref_src = np.linalg.inv(T)
+    half = length // 2
+    snippets = []
+    for middle in range(half, len(T) + 2 - half):
+        poses = np.empty((length, 4, 4))
+        poses[half] = np.eye(4)
+        for k in range(1, half + 1):
+            poses[half - k] = poses[half - k + 1] @ T_ref_src[middle - k, 0]
+            poses[half + k] = poses[half + k - 1] @ T_ref_src[middle + k - 2, 1]
+        snippets.append((int(frame_ids[middle - half]), poses))
+    return snippets
+
+
+@torch.no_grad()
+def triplet_poses(strategy: PoseStrategy, images: torch.Tensor, inv_depth: torch.Tensor, K: np.ndarray,
+                  loss: LossConfig, chunk: int = 8) -> np.ndarray:
+    """The strategy's ``T_src_ref`` (N-2, 2, 4, 4) for every triplet (c-1, c, c+1) of a sequence.
+
+    Args:
+        images: (N, 3, H, W) RGB in [0, 1].
+        inv_depth: (N, 1, H, W) the Depth-CNN's raw finest inverse depth of every frame (computed
+            once; normalised per triplet here as in training).
+        K: (3, 3) intrinsics at (H, W).
+    """
+    centres = range(1, len(images) - 1)
+    triplets = torch.stack([images[c - 1 : c + 2] for c in centres])
+    raw = torch.stack([inv_depth[c - 1 : c + 2] for c in centres])
+    K_t = torch.from_numpy(np.asarray(K)).float().to(images.device).expand(len(triplets), 3, 3)
+    poses = []
+    for start in range(0, len(triplets), chunk):
+        part = slice(start, start + chunk)
+        ref = (normalize_inverse_depth([raw[part]], loss.normalization) if loss.normalize else [raw[part]])[0][:, 1]
+        poses.append(strategy(triplets[part], K_t[part], ref).double().cpu().numpy())
+    return np.concatenate(poses)
+
+
 @torch.no_grad()
 def validate(depth_net: DepthNet, strategy: PoseStrategy, vset: ValidationSet, loss: LossConfig,
              device: torch.device) -> dict[str, float]:
-    """``depth/<metric>`` (mean over frames) and ``pose/snippet_ate`` (mean over 3-frame snippets, metres)."""
+    """``depth/<metric>`` (mean over frames), ``snippet_ate_5frame`` and ``snippet_ate_5frame_std``
+    (mean and population std over the 5-frame snippets, metres after per-snippet scaling)."""
     was_training = depth_net.training
     depth_net.eval()
     strategy.eval()
@@ -62,19 +122,10 @@ def validate(depth_net: DepthNet, strategy: PoseStrategy, vset: ValidationSet, l
         per_frame = [evaluate_image(gt, 1.0 / d, protocol="eigen")
                      for gt, d in zip(vset.depth, inv[:, 0].cpu().double().numpy(), strict=True)]
         metrics = {f"depth/{k}": v for k, v in DepthMetrics.mean(m for m in per_frame if m is not None).to_dict().items()}
-        triplets = torch.stack([images[i - 1 : i + 2] for i in range(1, len(images) - 1)])
-        K = torch.from_numpy(vset.K).float().to(device).expand(len(triplets), 3, 3)
-        snippets = []
-        for start in range(0, len(triplets), 8):
-            chunk = triplets[start : start + 8]
-            raw = predict_triplet_inverse_depth(depth_net, chunk, 1)
-            ref = (normalize_inverse_depth(raw, loss.normalization) if loss.normalize else raw)[0][:, 1]
-            T_src_ref = strategy(chunk, K[: len(chunk)], ref).double().cpu()
-            T_ref_src = torch.linalg.inv(T_src_ref).numpy()
-            for b in range(len(chunk)):
-                poses = np.stack([T_ref_src[b, 0], np.eye(4), T_ref_src[b, 1]])
-                snippets.append((int(vset.gt.frame_ids[start + b]), poses))
-        metrics["pose/snippet_ate"] = snippet_ate_of_snippets(vset.gt, snippets).mean
+        snippets = chain_snippets(triplet_poses(strategy, images, inv, vset.K, loss), vset.gt.frame_ids)
+        ate = snippet_ate_of_snippets(vset.gt, snippets)
+        metrics["snippet_ate_5frame"] = ate.mean
+        metrics["snippet_ate_5frame_std"] = ate.std
         return metrics
     finally:
         depth_net.train(was_training)

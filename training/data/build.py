@@ -31,17 +31,59 @@ def synthetic_root(data) -> Path:
     return default_cache_dir()
 
 
+def validation_root(data) -> Path:
+    """Where the held-out synthetic world ``data.val_sequence`` is rendered: beside the training worlds
+    for synthetic (and prepared) data, in ``default_cache_dir()`` when ``data.root`` is a real dataset."""
+    if data.source in ("synthetic", "prepared"):
+        return synthetic_root(data)
+    from vo.data.synth import default_cache_dir
+
+    return default_cache_dir()
+
+
+#: The overrides of a run that needs no dataset (docs/training.md, "Quick start"); quoted by the errors below.
+SYNTHETIC_OVERRIDES = "data.source=synthetic data.val_sequence=99 model.width=0.25 schedule.epochs=2"
+_REQUIRED_KEYS = {
+    "kitti_raw": (("root", "the KITTI raw root holding DATE/DATE_drive_XXXX_sync/"),
+                  ("eigen_test_split", "the Eigen test list whose drives stay out of training, e.g. "
+                                       "../shared/data/splits/eigen_test_files.txt")),
+    "kitti_odometry": (("root", "the KITTI odometry root holding sequences/NN/"),),
+    "cityscapes": (("root", "the Cityscapes root holding leftImg8bit_sequence/ and camera/"),),
+    "prepared": (("cache_dir", "a folder written by vo-prepare"),),
+    "synthetic": (),
+}
+
+
+def check_data_config(data, *, config: str = "training/configs/posecnn.yaml", command: str = "vo-train") -> None:
+    """Refuse a ``DataConfig`` whose source lacks the keys it needs, before anything is read or written.
+
+    The message names every missing key, shows the override that sets it, and a synthetic-data
+    command that needs no dataset (``config`` and ``command``: the YAML and the command the user ran).
+    """
+    if data.source not in _REQUIRED_KEYS:
+        raise ConfigError(f"data.source={data.source!r} is not one of {', '.join(_REQUIRED_KEYS)}")
+    missing = [(key, what) for key, what in _REQUIRED_KEYS[data.source] if not getattr(data, key)]
+    if not missing:
+        return
+    needs = " and ".join(f"data.{key} ({what})" for key, what in missing)
+    example = " ".join(f"data.{key}=/path/to/{'eigen_test_files.txt' if key == 'eigen_test_split' else data.source}"
+                       for key, _ in missing)
+    raise ConfigError(
+        f"data.source={data.source} needs {needs}, which {'is' if len(missing) == 1 else 'are'} not set; add "
+        f"{'it as an override' if len(missing) == 1 else 'them as overrides'}, e.g. {command} --config {config} {example}. "
+        f"Without a dataset, train on rendered synthetic worlds instead (docs/training.md, Quick start): "
+        f"vo-train --config {config} --out runs/synthetic_{Path(config).stem} {SYNTHETIC_OVERRIDES}"
+        f"{' data.root=' if data.root else ''}"
+    )
+
+
 def clips_from_config(data) -> list[Clip]:
     """The clips a ``DataConfig`` names (see ``training/config.py`` for the keys)."""
+    check_data_config(data)
     if data.source == "synthetic":
         return synthetic_clips(synthetic_root(data), data.sequences, frames=data.synth_frames, width=data.width,
                                height=data.height, cameras=data.cameras)
-    if not data.root:
-        raise ConfigError(f"data.root is required for data.source={data.source}")
     if data.source == "kitti_raw":
-        if not data.eigen_test_split:
-            raise ConfigError("data.eigen_test_split is required for kitti_raw (the Eigen test list, e.g. "
-                              "../shared/data/splits/eigen_test_files.txt), so that test drives stay out of training")
         return kitti_raw_clips(data.root, data.eigen_test_split, cameras=data.cameras)
     if data.source == "kitti_odometry":
         return kitti_odometry_clips(data.root, data.sequences or ODOMETRY_TRAIN_SEQUENCES, cameras=data.cameras)
@@ -67,10 +109,9 @@ def cache_dir_for(data) -> Path:
 
 def prepare_from_config(data, *, progress: bool = True) -> Path:
     """Prepare (or finish preparing) the cache of ``data``; returns the cache folder."""
+    check_data_config(data)
     cache = cache_dir_for(data)
     if data.source == "prepared":
-        if not data.cache_dir:
-            raise ConfigError("data.source=prepared needs data.cache_dir (a folder written by vo-prepare)")
         return cache
     prepare_cache(clips_from_config(data), cache, size_hw=(data.height, data.width), min_flow_px=data.min_flow_px,
                   progress=progress)

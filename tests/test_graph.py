@@ -30,9 +30,9 @@ def test_smoothing_is_no_worse_than_raw_tracking():
     ate_smooth, _ = ate_rmse(smoothed, gt, with_scale=False)
     assert ate_raw < 0.01  # the raw front end works, so the comparison means something
     assert ate_smooth <= ate_raw
-    # The online (iSAM2) estimates exist for every frame and are close to the final ones.
-    online = graph.update()
-    assert sorted(online) == list(range(20))
+    # The online (iSAM2) estimates exist for every frame; after the batch solve estimate() is its result.
+    assert sorted(graph.estimates()) == list(range(20)) and len(graph) == 20
+    np.testing.assert_allclose(graph.estimate(7), smoothed[7])
     # Without a graph the tracker's final poses are its raw poses.
     raw_only, final_only, _ = _track(frames, None)
     np.testing.assert_allclose(final_only, raw_only)
@@ -72,6 +72,31 @@ def test_robust_kernel_down_weights_an_outlier():
     assert err_plain > 0.2  # the outlier drags a plain least-squares graph
     assert err_huber < 0.1 * err_plain
     assert err_cauchy < 0.05
+
+
+def test_online_estimate_of_one_node_is_the_isam2_estimate():
+    """estimate(i) reads one node out of iSAM2 (no full read-back per frame) and agrees with the
+    full estimate; a node added after the last update() is its initial guess."""
+    rng = np.random.default_rng(1)
+    gt = _chain(6, rng)
+    graph = PoseGraph(GraphConfig(information_scale=1.0))
+    for i, T in enumerate(gt):
+        graph.add_pose(i, T @ se3_exp(rng.normal(0, 0.05, 6)) if i else T)
+        if i:
+            graph.add_between(i - 1, i, se3_inverse(gt[i - 1]) @ T, np.eye(6) * 1e6)
+        graph.update()
+    everything = graph.estimates()
+    for i in range(6):
+        np.testing.assert_allclose(graph.estimate(i), everything[i], atol=1e-12)
+        assert np.linalg.norm(graph.estimate(i)[:3, 3] - gt[i][:3, 3]) < 0.01
+    late = se3_exp([0.0, 0.0, 0.0, 9.0, 0.0, 0.0])
+    graph.add_pose(6, late)
+    np.testing.assert_allclose(graph.estimate(6), late)
+    with pytest.raises(KeyError):
+        graph.estimate(7)
+    graph.add_pose(9, late)
+    with pytest.raises(ValueError, match="not after"):
+        graph.add_pose(8, np.eye(4))
 
 
 def test_disabled_graph_passes_initial_guesses_through():

@@ -304,3 +304,50 @@ def test_keyframe_map_is_voxel_downsampled_and_capped(rng: np.random.Generator) 
     capped = KeyframeMap(voxel_size=1.0, max_points=200)
     capped.add(points, colors)
     assert 0 < len(capped.points()[0]) <= 200 and capped.voxel_size in (2.0, 4.0)  # 5^3..6^3 cells at 2
+
+
+@pytest.mark.slow
+def test_camera_height_gives_metric_scale_end_to_end(synth_root: Path, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--camera-height`` on depth in wrong units: the trajectory comes out in metres.
+
+    The depth source is the ground truth times 0.37 (as a network's relative depth would be);
+    1.65 m is the synthetic camera's height (``synth.json``). Without the camera height the
+    trajectory would be 0.37 times too small; with it the Sim(3) scale is 1 within 3 %, and
+    every keyframe's reported scale (run.json) is about 1 / 0.37.
+    """
+    import vo.pipeline
+    from vo.depth.base import DepthMap
+
+    unit = 0.37
+    camera_height = json.loads((synth_root / "sequences" / "00" / "synth.json").read_text())["camera_height_m"]
+    real = vo.pipeline.make_depth_source
+
+    class WrongUnits:
+        """The gt source, in units of 1/0.37 m, flagged not metric."""
+
+        def __init__(self, inner) -> None:
+            self.inner, self.name = inner, inner.name
+            self.needs_gt_depth, self.needs_stereo = inner.needs_gt_depth, inner.needs_stereo
+
+        def predict(self, frame):
+            d = self.inner.predict(frame)
+            return DepthMap.from_depth(d.depth * np.float32(unit), metric=False, valid=d.valid)
+
+    monkeypatch.setattr(vo.pipeline, "make_depth_source", lambda *a, **k: WrongUnits(real(*a, **k)))
+    out = tmp_path / "out"
+    assert _vo_run("--dataset", "synthetic", "--root", str(synth_root), "--seq", "00", "--synthetic-frames",
+                   str(SYNTH_FRAMES), "--max-frames", "60", "--depth", "gt", "--camera-height", str(camera_height),
+                   "--out", str(out)) == 0
+    evaluation = json.loads((out / "eval.json").read_text())
+    info = json.loads((out / "run.json").read_text())
+    assert info["config"]["tracking"]["camera_height"] == pytest.approx(camera_height)
+    assert info["depth_metric"] is False
+    sim3_scale = evaluation["align_scale[sim3]"]
+    print(f"camera height {camera_height} m on depth x{unit}: Sim(3) scale {sim3_scale:.4f}, "
+          f"ATE[se3] {evaluation['ate_rmse_m[se3]']:.3f} m")
+    assert sim3_scale == pytest.approx(1.0, abs=0.03)
+    assert evaluation["ate_rmse_m[se3]"] < 0.02 * read_kitti(out / "00_gt.txt").path_length()
+    scales = [f["scale"] for f in info["frames"] if f["keyframe"]]
+    assert len(scales) >= 5 and all(s is not None for s in scales)
+    assert np.median(scales) == pytest.approx(1.0 / unit, rel=0.03)

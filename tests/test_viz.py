@@ -74,3 +74,52 @@ def test_rrd_is_moved_to_rerun_file_when_asked(synth_root: Path, tmp_path: Path)
     out = tmp_path / "out"
     assert _vo_run_synthetic(synth_root, "--max-frames", "6", "--rerun-file", str(target), "--out", str(out)) == 0
     assert target.stat().st_size > 1000 and not (out / "01.rrd").exists()
+
+
+def test_rerun_live_streams_to_a_viewer_url(synth_root: Path, tmp_path: Path) -> None:
+    """``--rerun live --rerun-url``: the frames reach a gRPC server (``rerun --save``: the rerun
+    CLI listening for SDK connections and streaming what it receives to an .rrd, no window)."""
+    import shutil
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from rerun.chunk import RrdReader
+
+    cli = shutil.which("rerun", path=str(Path(sys.executable).parent))
+    if cli is None:
+        pytest.skip("the rerun CLI of rerun-sdk is not installed beside this Python")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    received = tmp_path / "received.rrd"
+    server = subprocess.Popen([cli, "--save", str(received), "--port", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        out = tmp_path / "out"
+        assert _launch("vo.cli.run", ["--dataset", "synthetic", "--root", str(synth_root), "--seq", "01",
+                                      "--synthetic-frames", str(FRAMES), "--max-frames", "6", "--rerun", "live",
+                                      "--rerun-url", f"rerun+http://127.0.0.1:{port}/proxy", "--no-progress",
+                                      "--out", str(out)]) == 0
+        assert not list(out.glob("*.rrd"))  # live mode writes no file of its own
+        frames: set[str] = set()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            if received.exists():
+                chunks = list(RrdReader(received).stream())
+                frames = {c.entity_path for c in chunks}
+                if {"/world/camera", "/world/camera/image", "/plots/fps"} <= frames:
+                    break
+            time.sleep(0.2)
+    finally:
+        server.kill()  # it ignores SIGTERM while a client may still come; the file is streamed
+        server.wait(timeout=10)
+    assert {"/world", "/world/camera", "/world/camera/image", "/world/camera/depth", "/plots/fps"} <= frames

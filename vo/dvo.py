@@ -86,6 +86,7 @@ class DvoConfig:
     min_level_size: int = 8
     max_condition: float = 1e10
     max_photometric_error: float = 35.0
+    max_extrapolation: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -272,6 +273,8 @@ class DvoReference:
             threshold = cfg.convergence * 2.0**level
             min_valid = max(cfg.min_pixels, cfg.min_in_view * lvl.count)
             best_T, best = T, None
+            metric = np.array([1.0, 1.0, 1.0, lvl.mean_inv_depth, lvl.mean_inv_depth, lvl.mean_inv_depth])
+            previous: np.ndarray | None = None
             for it in range(cfg.max_iterations + 1):
                 ev = self._evaluate(lvl, images[level], T)
                 if ev.valid < min_valid or (best is not None and ev.cost > best.cost):
@@ -285,10 +288,11 @@ class DvoReference:
                 if xi is None:
                     break
                 iterations += 1
-                T = T @ se3_exp(-xi)
                 if max(np.linalg.norm(xi[:3]), np.linalg.norm(xi[3:]) * lvl.mean_inv_depth) < threshold:
-                    best_T = T
+                    best_T = T @ se3_exp(-xi)
                     break
+                T = T @ se3_exp(-xi * _step_extrapolation(xi * metric, previous, cfg.max_extrapolation))
+                previous = xi * metric
             T = best_T
             if level == finest_level:
                 final = best
@@ -385,6 +389,27 @@ class DvoReference:
             T_cur_ref=T, information=H / sigma2, in_view_fraction=float(in_view),
             photometric_error=photometric, success=True, iterations=iterations,
         )
+
+
+def _step_extrapolation(step: np.ndarray, previous: np.ndarray | None, limit: float) -> float:
+    """Factor on a Gauss-Newton step that follows the previous one in nearly the same direction.
+
+    The inverse-compositional Hessian comes from the reference image's gradients; when the
+    current image is a zoomed (forward motion) or blurred view of it, that Hessian is too large
+    and the steps shrink geometrically, ``xi_k ~ rho xi_{k-1}``, each one a fraction of the way.
+    The sum of that series is ``xi_k / (1 - rho)``: with ``rho`` measured as the projection of
+    the step on the previous one (both in the unit-free metric of the convergence test), the step
+    is stretched by ``1 / (1 - rho)``, at most ``limit``. Only for well-aligned steps (cosine
+    above 0.9, ``0 < rho < 1``); an overshoot raises the cost and is undone by the caller.
+    """
+    if previous is None or limit <= 1.0:
+        return 1.0
+    norms = float(np.linalg.norm(step) * np.linalg.norm(previous))
+    dot = float(step @ previous)
+    if norms == 0.0 or dot < 0.9 * norms:
+        return 1.0
+    rho = dot / float(previous @ previous)
+    return min(limit, 1.0 / (1.0 - rho)) if 0.0 < rho < 1.0 else 1.0
 
 
 def _residual_variance(ev: _Evaluation) -> float:

@@ -240,11 +240,30 @@ def image_pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
 
 
 def depth_pyramid(depth: np.ndarray, levels: int) -> list[np.ndarray]:
-    """``levels`` float32 z-depth maps (0 = invalid), finest first; see :func:`downsample_depth`."""
+    """``levels`` float32 z-depth maps (0 = invalid), finest first; see :func:`downsample_depth`.
+
+    Same result as repeated :func:`downsample_depth` (up to float rounding), computed with two
+    OpenCV 2x2 box averages per level: of the inverse depth (0 where invalid) and of the
+    validity mask, whose ratio is the mean inverse depth of the valid pixels.
+    """
     d0 = np.asarray(depth, dtype=np.float32)
-    out = [np.where(np.isfinite(d0) & (d0 > 0), d0, 0.0).astype(np.float32)]
+    with np.errstate(invalid="ignore"):
+        valid = (d0 > 0) & np.isfinite(d0)
+    out = [np.where(valid, d0, np.float32(0.0))]
+    inv = np.zeros_like(out[0])
+    np.divide(np.float32(1.0), out[0], out=inv, where=valid)
+    weight = valid.astype(np.float32)
     for _ in range(levels - 1):
-        out.append(downsample_depth(out[-1]))
+        h, w = inv.shape[0] // 2, inv.shape[1] // 2
+        inv_mean = cv2.resize(inv[: 2 * h, : 2 * w], (w, h), interpolation=cv2.INTER_AREA)
+        fraction = cv2.resize(weight[: 2 * h, : 2 * w], (w, h), interpolation=cv2.INTER_AREA)
+        has = fraction > 0
+        inv = np.zeros_like(inv_mean)
+        np.divide(inv_mean, fraction, out=inv, where=has)
+        level = np.zeros_like(inv)
+        np.divide(np.float32(1.0), inv, out=level, where=has)
+        out.append(level)
+        weight = has.astype(np.float32)
     return out
 
 

@@ -1,8 +1,8 @@
 """The run-time pipeline: frame source -> depth -> tracking -> pose graph, with per-stage timings.
 
-Frames are streamed (one in memory at a time); what is kept per frame is a pose and a few
-numbers, and the keyframe map is capped, so memory does not grow with the sequence length
-beyond those. Ctrl-C stops cleanly between frames: the frames tracked so far are optimised and
+Frames are streamed (one in memory at a time); what is kept per frame is one row of a
+:class:`FrameLog` (a pose, its ground truth and a few numbers in growing numpy arrays), and the
+keyframe map is capped, so memory does not grow with the sequence length beyond those. Ctrl-C stops cleanly between frames: the frames tracked so far are optimised and
 returned with ``interrupted=True`` (a second Ctrl-C aborts at once).
 """
 
@@ -36,13 +36,14 @@ from vo.geometry import resize_intrinsics, se3_inverse
 from vo.graph import PoseGraph
 from vo.keyframe_map import KeyframeMap
 from vo.outputs import StagedOutputDir, write_json, write_map_ply, write_trajectories
+from vo.pose_buffer import PoseBuffer
 from vo.run_config import RunConfig
 from vo.tracking import TrackedFrame, Tracker
 from vo.trajectory_io import Trajectory
 
 log = logging.getLogger(__name__)
 
-STAGES = ("read", "depth", "tracking", "graph", "viz", "output")
+STAGES = ("read", "depth", "tracking", "graph", "graph_final", "viz", "output")
 
 
 class FrameSource(Protocol):
@@ -92,7 +93,8 @@ class StageTimer:
 
 
 class _TimedGraph:
-    """A :class:`PoseGraph` whose method calls are charged to the ``graph`` stage."""
+    """A :class:`PoseGraph` whose method calls are charged to the ``graph`` stage (the online
+    part, per frame), except the final batch :meth:`PoseGraph.optimize`: ``graph_final``."""
 
     def __init__(self, graph: PoseGraph, timer: StageTimer) -> None:
         self._graph = graph
@@ -103,11 +105,71 @@ class _TimedGraph:
         if not callable(attr):
             return attr
 
+        stage = "graph_final" if name == "optimize" else "graph"
+
         def timed(*args: Any, **kwargs: Any) -> Any:
-            with self._timer("graph"):
+            with self._timer(stage):
                 return attr(*args, **kwargs)
 
         return timed
+
+
+_FRAME_DTYPE = np.dtype([
+    ("index", np.int64), ("timestamp", np.float64), ("keyframe", np.bool_), ("dvo_ok", np.bool_),
+    ("scale", np.float64), ("in_view", np.float64), ("photometric_error", np.float64),
+])
+
+
+class FrameLog:
+    """What a run keeps per frame, as growing numpy arrays (no per-frame Python objects).
+
+    Columns (``log.column(name)``, each (N,)): ``index`` int64, ``timestamp`` float64 seconds,
+    ``keyframe`` and ``dvo_ok`` bool, ``scale`` float64 (NaN for non-keyframes), ``in_view`` and
+    ``photometric_error`` float64 (see :class:`vo.tracking.TrackedFrame`). ``raw`` holds the
+    tracked (unsmoothed) ``T_world_cam`` per frame, ``gt`` the ground truth (None once a frame
+    without it was appended); ``num_keyframes`` counts the keyframes.
+    """
+
+    def __init__(self, capacity: int = 256) -> None:
+        self._rows = np.zeros(max(1, capacity), _FRAME_DTYPE)
+        self._n = 0
+        self.num_keyframes = 0
+        self.raw = PoseBuffer(capacity)
+        self.gt: PoseBuffer | None = PoseBuffer(capacity)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, tracked: TrackedFrame, T_world_cam_gt: np.ndarray | None) -> None:
+        """One processed frame (in order) and its ground-truth pose, if known."""
+        if self._n == len(self._rows):
+            self._rows = np.concatenate([self._rows, np.zeros_like(self._rows)])
+        self._rows[self._n] = (
+            tracked.index, tracked.timestamp, tracked.is_keyframe, tracked.dvo_ok,
+            np.nan if tracked.scale is None else tracked.scale, tracked.in_view_fraction, tracked.photometric_error,
+        )
+        self._n += 1
+        self.num_keyframes += bool(tracked.is_keyframe)
+        self.raw.append(tracked.index, tracked.T_world_cam)
+        if self.gt is not None:
+            if T_world_cam_gt is None:
+                self.gt = None
+            else:
+                self.gt.append(tracked.index, T_world_cam_gt)
+
+    def column(self, name: str) -> np.ndarray:
+        """(N,) values of column ``name`` (a copy)."""
+        return self._rows[name][: self._n].copy()
+
+    def records(self) -> list[dict[str, Any]]:
+        """One dict per frame in the ``run.json`` "frames" layout (``scale`` None off keyframes)."""
+        rows = self._rows[: self._n]
+        return [
+            {"index": int(r["index"]), "timestamp": float(r["timestamp"]), "keyframe": bool(r["keyframe"]),
+             "dvo_ok": bool(r["dvo_ok"]), "scale": None if np.isnan(r["scale"]) else float(r["scale"]),
+             "in_view": float(r["in_view"]), "photometric_error": float(r["photometric_error"])}
+            for r in rows
+        ]
 
 
 @dataclass(frozen=True)
@@ -115,11 +177,12 @@ class RunResult:
     """What a run produced.
 
     Attributes:
-        frames: the tracker's record of every processed frame, in order.
+        frames: the per-frame record of every processed frame, in order.
         est: final (smoothed) trajectory, first pose the identity.
         raw: the tracking result before the final pose-graph optimisation, same frames.
         gt: ground truth of the same frames re-expressed so its first pose is the identity, or None.
-        timings_s: seconds per stage (``read``, ``depth``, ``tracking``, ``graph``, ``viz``) and ``total``.
+        timings_s: seconds per stage (``read``, ``depth``, ``tracking``, ``graph`` (online iSAM2
+            steps), ``graph_final`` (the final batch optimisation), ``viz``) and ``total``.
         fps: processed frames per second over the whole loop.
         interrupted: the run was stopped by Ctrl-C.
         working_size: (width, height) tracking ran at.
@@ -130,7 +193,7 @@ class RunResult:
             when they left the tracker's store (voxel-downsampled and capped either way).
     """
 
-    frames: list[TrackedFrame]
+    frames: FrameLog
     est: Trajectory
     raw: Trajectory
     gt: Trajectory | None
@@ -167,11 +230,10 @@ class _StopFlag:
             signal.signal(signal.SIGINT, previous)
 
 
-def _trajectory(poses: list[np.ndarray], frames: list[TrackedFrame]) -> Trajectory:
-    """Poses re-expressed relative to the first one (``T_world_cam[0] = I``)."""
-    T = np.stack(poses)
-    T = se3_inverse(T[0])[None] @ T
-    return Trajectory(T, np.array([f.timestamp for f in frames]), np.array([f.index for f in frames], dtype=np.int64))
+def _trajectory(poses: np.ndarray, frames: FrameLog) -> Trajectory:
+    """(N, 4, 4) poses of ``frames`` re-expressed relative to the first one (``T_world_cam[0] = I``)."""
+    T = se3_inverse(poses[0])[None] @ poses
+    return Trajectory(T, frames.column("timestamp"), frames.column("index"))
 
 
 def run_pipeline(
@@ -195,8 +257,7 @@ def run_pipeline(
     final_map: KeyframeMap | None = None
     tracker: Tracker | None = None
     K_work: np.ndarray | None = None
-    frames: list[TrackedFrame] = []
-    gt_poses: list[np.ndarray | None] = []
+    frames = FrameLog()
     depth_metric: bool | None = None
     interrupted = False
     frames_iter = iter(source)
@@ -231,8 +292,7 @@ def run_pipeline(
             with timer("tracking"):
                 tracked = tracker.track(work.index, work.timestamp, gray, depth.depth,
                                         colour=work.image if work.image.ndim == 3 else None)
-            frames.append(tracked)
-            gt_poses.append(frame.T_world_cam_gt)
+            frames.append(tracked, frame.T_world_cam_gt)
             fps = len(frames) / max(time.perf_counter() - start, 1e-9)
             if observer is not None and kmap is not None and tracked.is_keyframe:
                 with timer("viz"):
@@ -244,19 +304,17 @@ def run_pipeline(
                         observer.log_map(*kmap.points())
             bar.update(1)
             if len(frames) % 10 == 0:
-                bar.set_postfix(fps=f"{fps:.1f}", kf=sum(f.is_keyframe for f in frames[-10:]))
+                bar.set_postfix(fps=f"{fps:.1f}", kf=frames.num_keyframes)
     loop_s = time.perf_counter() - start
     if tracker is None:
         raise DataError("the source yielded no frames")
-    with timer("graph"):
+    with timer("graph_final"):
         final = tracker.finish()
     if final_map is not None:
         final_map.add(*tracker.keyframe_points(final))
-    est = _trajectory([final[f.index] for f in frames], frames)
-    raw = _trajectory([f.T_world_cam for f in frames], frames)
-    gt = None
-    if all(T is not None for T in gt_poses):
-        gt = _trajectory(gt_poses, frames)
+    est = _trajectory(np.stack([final[int(i)] for i in frames.raw.indices]), frames)
+    raw = _trajectory(frames.raw.poses, frames)
+    gt = None if frames.gt is None else _trajectory(frames.gt.poses, frames)
     if observer is not None:
         with timer("viz"):
             observer.log_final(est.positions_xyz)
@@ -434,12 +492,8 @@ def _run_info(request: RunRequest, name: str, spec: str, config: RunConfig, resu
         "timings_s": timings,
         "fps": result.fps,
         "num_frames": len(result.frames),
-        "num_keyframes": int(sum(f.is_keyframe for f in result.frames)),
-        "frames": [
-            {"index": f.index, "timestamp": f.timestamp, "keyframe": f.is_keyframe, "dvo_ok": f.dvo_ok,
-             "scale": f.scale, "in_view": f.in_view_fraction, "photometric_error": f.photometric_error}
-            for f in result.frames
-        ],
+        "num_keyframes": result.frames.num_keyframes,
+        "frames": result.frames.records(),
         "interrupted": result.interrupted,
         "evaluation": None if evaluation is None else evaluation.to_dict(),
     }

@@ -25,6 +25,7 @@ from vo.dvo import DvoConfig, DvoReference, DvoResult
 from vo.geometry import orthonormalize, rotation_angle_deg, se3_inverse, strided_intrinsics, unproject
 from vo.graph import PoseGraph
 from vo.keyframe_map import KeyframeMap
+from vo.pose_buffer import PoseBuffer
 from vo.scale import align_depth_scale, ground_plane_height
 
 logger = logging.getLogger(__name__)
@@ -135,15 +136,15 @@ class Tracker:
         self.point_map = point_map
         self._keyframes: deque[_Keyframe] = deque(maxlen=1 + max(0, config.extra_keyframes))
         self._map: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-        self._poses: dict[int, np.ndarray] = {}
+        self._poses = PoseBuffer()
         self._prev: list[tuple[int, np.ndarray]] = []  # last two (index, T_world_cam)
         self._failures = 0
         self._last_scale = 1.0
 
     @property
     def poses(self) -> dict[int, np.ndarray]:
-        """Raw tracked ``T_world_cam`` of every frame so far."""
-        return dict(self._poses)
+        """Raw tracked ``T_world_cam`` of every frame so far (a new dict: O(N), on demand)."""
+        return self._poses.to_dict()
 
     def track(
         self,
@@ -247,7 +248,7 @@ class Tracker:
     def _record(self, index: int, T_world_cam: np.ndarray) -> None:
         # Chained products drift off SO(3) by rounding; the constant-velocity guess would amplify it.
         T_world_cam[:3, :3] = orthonormalize(T_world_cam[:3, :3])
-        self._poses[index] = T_world_cam
+        self._poses.append(index, T_world_cam)
         self._prev = [*self._prev[-1:], (index, T_world_cam)]
 
     def _add_to_graph(self, index: int, T_world_cur: np.ndarray, kf: _Keyframe, result: DvoResult) -> None:

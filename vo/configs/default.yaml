@@ -32,6 +32,7 @@ tracking:  # keyframes, motion model, scale (``vo.tracking.TrackingConfig``).
     min_level_size: 8  # smallest image side (pixels) of a pyramid level.
     max_condition: 10000000000.0  # a weighted Hessian with a larger condition number is treated as singular.
     max_photometric_error: 35.0  # a final mean absolute residual above this (intensity units) is a failure: aligned natural images stay well below it, misaligned ones reach 40-60.
+    max_extrapolation: 3.0  # largest stretch of a Gauss-Newton step that continues the previous one (steps shrinking geometrically, as when the inverse-compositional Hessian of the reference overestimates the current image's curvature, are summed as a series ``xi / (1 - rho)``); 1 = plain Gauss-Newton steps. An overshoot raises the cost and is undone.
   keyframe_min_in_view: 0.7  # new keyframe when the in-view fraction against the keyframe drops below this.
   keyframe_translation: 0.1  # new keyframe when the translation from the keyframe exceeds this fraction of the keyframe's median depth.
   keyframe_rotation_deg: 5.0  # new keyframe when the rotation from the keyframe exceeds this.
@@ -49,6 +50,7 @@ graph:  # pose-graph smoothing (``vo.graph.GraphConfig``).
   robust_threshold: 1.345  # kernel parameter on the whitened error (units of sigma).
   information_scale: 0.001  # factor on every measurement's information. DVO treats pixels as independent, which makes its information far too confident in absolute terms; the factor brings whitened errors of good measurements to O(1), so that the robust threshold means what it says. Only the ratio between measurements matters otherwise.
   prior_sigma: 1e-06  # standard deviation (rad and pose units) of the prior on the first pose.
+  window: 100  # updates (frames) a node stays in the online fixed-lag smoother after the last measurement that uses it; older nodes are marginalised so each online step costs the same however long the sequence. The final batch solve uses every factor regardless.
   relinearize_threshold: 0.01  # iSAM2 relinearisation settings.
   relinearize_skip: 1  # iSAM2 relinearisation settings.
   batch_max_iterations: 100  # Levenberg-Marquardt iterations of the final :meth:`PoseGraph.optimize`.

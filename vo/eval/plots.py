@@ -47,13 +47,18 @@ def trajectories_png(xyz_gt: np.ndarray, series: Sequence[Series], *, title: str
     if failures:
         points = np.concatenate(failures)
         ax.plot(points[:, 0], points[:, 2], "x", color="red", markersize=6, label="DVO failed")
+    _finish_top_down(ax, title)
+    return _png(fig)
+
+
+def _finish_top_down(ax, title: str) -> None:
+    """Axes, equal aspect, grid, legend and title of a top-down (x-z) trajectory plot."""
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     ax.set_title(title, fontsize=10)
-    return _png(fig)
 
 
 def error_along_png(
@@ -67,12 +72,7 @@ def error_along_png(
     if failed.any():
         ax.plot(xyz_est[failed, 0], xyz_est[failed, 2], "x", color="red", markersize=6, label="DVO failed")
     fig.colorbar(points, ax=ax, label="position error (m)")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    ax.set_title(title, fontsize=10)
+    _finish_top_down(ax, title)
     return _png(fig)
 
 

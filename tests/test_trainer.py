@@ -17,7 +17,13 @@ import torch
 
 from training.config import load_train_config
 from training.data import TripletDataset
-from training.guards import CollapseDetector, DepthCollapseError, NonFiniteLossError
+from training.guards import (
+    CollapseDetector,
+    DepthCollapseError,
+    DepthSaturationError,
+    NonFiniteLossError,
+    SaturationDetector,
+)
 from training.trainer import build_models, evaluate_loss, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -195,6 +201,36 @@ def test_depth_collapse_is_detected(trained, workdir: Path) -> None:
     detector.update(3, 0.01)
     with pytest.raises(DepthCollapseError):
         detector.update(4, 0.01)
+
+
+def test_depth_saturation_is_detected(trained, workdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Head biases of +30 put the sigmoid at 1 everywhere (the failure of docs/training.md); the run stops."""
+    trained("posecnn")
+    from training import trainer
+
+    def saturated_models(cfg):
+        depth_net, strategy = build_models(cfg)
+        with torch.no_grad():
+            for head in depth_net.heads:
+                head[1].bias.fill_(30.0)
+        return depth_net, strategy
+
+    monkeypatch.setattr(trainer, "build_models", saturated_models)
+    cfg = load_train_config(CONFIGS / "posecnn.yaml", _overrides(workdir, **{"schedule.steps": 10,
+                                                                             "guards.saturation_patience": 3}))
+    with pytest.raises(DepthSaturationError, match=r"step 3: depth saturation: the mean raw inverse depth has been "
+                                                   r"within 1% of the upper bound 10.01.*scale_anchor_weight"):
+        train(cfg, workdir / "saturation", progress=False)
+
+
+def test_saturation_detector_counts_consecutive_steps() -> None:
+    detector = SaturationDetector(10.01, 0.01, 1e-4, 2)
+    detector.update(1, 9.95, 0.5)  # within 1% of the bound
+    detector.update(2, 9.80, 0.5)  # a healthy step resets the count
+    detector.update(3, 5.0, 1e-6)  # a constant map (here mid-range) counts too
+    with pytest.raises(DepthSaturationError, match=r"step 4: .*spatial std of the raw inverse depth has been below"):
+        detector.update(4, 0.01, 0.0)
+    assert SaturationDetector(10.01, 0.01, 1e-4, 0).update(1, 10.01, 0.0) is None  # patience 0: off
 
 
 @pytest.mark.slow

@@ -57,11 +57,16 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class OptimConfig:
-    """Adam (paper section 5: lr 1e-4, betas 0.9 / 0.999)."""
+    """Adam (paper section 5: lr 1e-4, betas 0.9 / 0.999) and the regularisers added to the paper's loss."""
 
     lr: float = 1e-4  # learning rate
     betas: tuple[float, ...] = (0.9, 0.999)  # Adam beta1, beta2
     weight_decay: float = 0.0  # L2 penalty (paper: none)
+    scale_anchor_weight: float = 0.01  # weight of log(mean raw inverse depth / 5.01)^2 per map and scale, keeps the sigmoid unsaturated (not in the paper; 0 = off)
+
+    def __post_init__(self) -> None:
+        if self.scale_anchor_weight < 0:
+            raise ValueError(f"optim.scale_anchor_weight must be >= 0, got {self.scale_anchor_weight}")
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,9 @@ class GuardConfig:
 
     collapse_inv_depth: float = 0.02  # depth collapse: mean raw inverse depth below this ...
     collapse_patience: int = 200  # ... for this many consecutive steps stops the run (paper Fig. 3)
+    saturation_tolerance: float = 0.01  # sigmoid saturation: mean raw inverse depth within this of 10.01 (relative) ...
+    saturation_min_std: float = 1e-4  # ... or per-image spatial std of the raw inverse depth below this ...
+    saturation_patience: int = 20  # ... for this many consecutive steps stops the run (0 = off)
 
 
 @dataclass(frozen=True)

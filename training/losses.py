@@ -14,6 +14,7 @@ SSIM_C1 = 0.01**2  # Godard et al.'s constants for images in [0, 1]
 SSIM_C2 = 0.03**2
 NORMALIZATIONS = ("image", "triplet")
 TRIPLET_TARGET_MEAN = 10.0  # the official code rescales a triplet's mean inverse depth to 10
+SCALE_ANCHOR_TARGET = 5.01  # the Depth-CNN's 10 sigmoid(0) + 0.01: the middle of its output range, steepest slope
 
 
 def normalize_inverse_depth(inv_depths: list[Tensor], variant: str = "image") -> list[Tensor]:
@@ -42,6 +43,22 @@ def normalize_inverse_depth(inv_depths: list[Tensor], variant: str = "image") ->
         return [d / d.mean(dim=(2, 3, 4), keepdim=True) for d in inv_depths]
     scale = inv_depths[0].mean(dim=(1, 2, 3, 4), keepdim=True) / TRIPLET_TARGET_MEAN
     return [d / scale for d in inv_depths]
+
+
+def scale_anchor_loss(inv_depths: list[Tensor], target: float = SCALE_ANCHOR_TARGET) -> Tensor:
+    """Scale anchor (B,): ``sum_k mean_F log(mean(D) / target)^2`` over the scales of a sample.
+
+    Args:
+        inv_depths: pyramid of raw (un-normalised) (B, F, 1, h, w) inverse depths, finest first.
+        target: the mean raw inverse depth each depth map is pulled towards.
+
+    The per-image normalisation (eq. 7) makes the appearance and smoothness losses blind to each
+    map's raw scale; this term (not in the paper) fixes that free direction at the middle of the
+    sigmoid's range, so that it cannot wander into saturation (docs/training.md). It is zero for
+    a map whose mean is ``target`` and does not change the normalised maps the losses see.
+    """
+    parts = [torch.log(d.mean(dim=(2, 3, 4)) / target).square().mean(1) for d in inv_depths]
+    return torch.stack(parts).sum(0)
 
 
 def masked_mean(values: Tensor, mask: Tensor) -> Tensor:

@@ -20,7 +20,13 @@ from torch import Tensor, nn
 from training.batch import TripletBatch
 from training.ddvo import DdvoTorchConfig, ddvo_track
 from training.geometry import intrinsics_pyramid, inverse_warp, pyramid, se3_exp, se3_inverse
-from training.losses import NORMALIZATIONS, normalize_inverse_depth, photometric_loss, smoothness_loss
+from training.losses import (
+    NORMALIZATIONS,
+    normalize_inverse_depth,
+    photometric_loss,
+    scale_anchor_loss,
+    smoothness_loss,
+)
 from training.nets.depth import normalize_input
 from training.nets.pose import PoseNet
 
@@ -61,6 +67,8 @@ class LossOutput:
     photometric: Tensor
     smoothness: Tensor
     mean_inv_depth: Tensor  # mean raw (un-normalised) finest inverse depth, detached: the scale curve of Fig. 3
+    inv_depth_std: Tensor | None = None  # mean over images of the spatial std of the raw finest inverse depth, detached
+    scale_anchor: Tensor | None = None  # scale_anchor_loss of the raw pyramid, mean over the batch (not in total)
     terms: dict[str, Tensor] = field(default_factory=dict)
     T_src_ref: Tensor | None = None  # (B, 2, 4, 4) poses used, detached
 
@@ -197,8 +205,9 @@ def compute_losses(batch: TripletBatch, depth_net: nn.Module, strategy: PoseStra
     normalised (N, 3, H, W) in, a list of inverse-depth scales out); ``strategy`` gives the poses
     from the normalised (when ``cfg.normalize``) finest inverse depth of I2.
 
-    ``total = sum_k appearance_k + smoothness_weight * sum_s smoothness_s``; terms are named
-    ``photometric/s{k}`` (k = 0 finest) and ``smoothness/s{s}``.
+    ``total = sum_k appearance_k + smoothness_weight * sum_s smoothness_s`` ; terms are named
+    ``photometric/s{k}`` (k = 0 finest) and ``smoothness/s{s}``. ``scale_anchor`` (not in the
+    paper, not in ``total``) is the trainer's regulariser of the raw scale, ``optim.scale_anchor_weight``.
     """
     images, K = batch.images, batch.K
     B, F, C, H, W = images.shape
@@ -228,5 +237,6 @@ def compute_losses(batch: TripletBatch, depth_net: nn.Module, strategy: PoseStra
     total = photometric + cfg.smoothness_weight * smoothness
     return LossOutput(
         total=total, photometric=photometric, smoothness=smoothness,
-        mean_inv_depth=raw[0].detach().mean(), terms=terms, T_src_ref=T_src_ref.detach(),
+        mean_inv_depth=raw[0].detach().mean(), inv_depth_std=raw[0].detach().flatten(2).std(2).mean(),
+        scale_anchor=scale_anchor_loss(raw).mean(), terms=terms, T_src_ref=T_src_ref.detach(),
     )

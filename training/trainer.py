@@ -1,8 +1,8 @@
 """The training loop: one step = one batch of triplets per process, Adam on the Depth-CNN (and Pose-CNN).
 
 Per step (paper section 4, eq. 15): ``compute_losses`` (Depth-CNN, normalisation, pose strategy,
-bidirectional appearance + smoothness), guards (NaN/Inf names the term; depth collapse), backward,
-Adam. Logged per step to ``OUT/train_log.csv`` and TensorBoard (``OUT/tb``): every loss term and
+bidirectional appearance + smoothness), plus the scale anchor (``optim.scale_anchor_weight``, not
+in the paper), guards (NaN/Inf names the term; depth collapse; sigmoid saturation), backward, Adam. Logged per step to ``OUT/train_log.csv`` and TensorBoard (``OUT/tb``): every loss term and
 the mean raw inverse depth (the scale curve of the paper's Fig. 3).
 
 Reproducible and resumable: the data order of epoch ``e`` is a pure function of ``(seed, e)``
@@ -58,6 +58,7 @@ from training.distributed import (
 from training.guards import (
     CollapseDetector,
     NonFiniteLossError,
+    SaturationDetector,
     TrainingError,
     non_finite_gradients,
     non_finite_terms,
@@ -65,6 +66,7 @@ from training.guards import (
 )
 from training.model import LossConfig, PoseStrategy, build_strategy, compute_losses
 from training.nets import DepthNet, PoseNet
+from training.nets.depth import INV_DEPTH_MIN, INV_DEPTH_SCALE
 from training.validation import load_validation_set, validate
 from vo.config import config_to_dict, git_revision, save_run_config
 from vo.errors import ConfigError, DataError, ModelError
@@ -246,7 +248,7 @@ def _prepare_data(cfg: TrainConfig, ctx: DistContext, progress: bool) -> Triplet
 
 def _checkpoint_payload(cfg: TrainConfig, depth_net: DepthNet, strategy: PoseStrategy, optimizer: torch.optim.Optimizer,
                         step: int, steps_per_epoch: int, global_batch: int, num_triplets: int,
-                        collapse: CollapseDetector) -> dict:
+                        collapse: CollapseDetector, saturation: SaturationDetector) -> dict:
     epoch, in_epoch = divmod(step, steps_per_epoch)
     return {
         "depth_net": depth_net.state_dict(),
@@ -258,6 +260,7 @@ def _checkpoint_payload(cfg: TrainConfig, depth_net: DepthNet, strategy: PoseStr
         "num_triplets": num_triplets,
         "global_batch": global_batch,
         "collapse_count": collapse.count,
+        "saturation_count": saturation.count,
         "rng": capture_rng_state(),
         "config": config_to_dict(cfg),
         "git_revision": git_revision(),
@@ -276,7 +279,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, *, resume: bool = False,
         progress: show a tqdm bar (rank 0).
 
     Raises:
-        NonFiniteLossError, DepthCollapseError: the guards (the last checkpoint stays intact).
+        NonFiniteLossError, DepthCollapseError, DepthSaturationError: the guards (the last checkpoint
+            stays intact).
     """
     out_dir = Path(out_dir)
     ctx = init_distributed(cfg.schedule.device)
@@ -308,7 +312,10 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
     strategy.to(ctx.device)
     params = [p for p in depth_net.parameters() if p.requires_grad] + strategy.trainable_parameters()
     optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay)
-    collapse = CollapseDetector(cfg.guards.collapse_inv_depth, cfg.guards.collapse_patience)
+    g = cfg.guards
+    collapse = CollapseDetector(g.collapse_inv_depth, g.collapse_patience)
+    saturation = SaturationDetector(INV_DEPTH_SCALE + INV_DEPTH_MIN, g.saturation_tolerance, g.saturation_min_std,
+                                    g.saturation_patience)
     step = 0
     if resume and existing:
         path = existing[-1][1]
@@ -321,6 +328,7 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
             strategy.pose_net.load_state_dict(ckpt["pose_net"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step, collapse.count = int(ckpt["step"]), int(ckpt["collapse_count"])
+        saturation.count = int(ckpt.get("saturation_count", 0))
         restore_rng_state(ckpt["rng"])
         if ctx.is_main:
             log.info("resumed from %s (step %d, epoch %d, position %d)", path, step, ckpt["epoch"], ckpt["position"])
@@ -357,15 +365,19 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
             part = shard(in_epoch * global_batch, s.batch_size, ctx.rank)
             batch = dataset.batch(order[part], flips[part]).to(ctx.device)
             out = compute_losses(batch, depth_model, strategy_model, cfg.loss)
+            objective = out.total
             terms = {**out.terms, "photometric": out.photometric, "smoothness": out.smoothness, "total": out.total}
+            if cfg.optim.scale_anchor_weight > 0:
+                objective = objective + cfg.optim.scale_anchor_weight * out.scale_anchor
+                terms["scale_anchor"] = out.scale_anchor
             bad = non_finite_terms(terms)
-            shared = all_reduce_sum(ctx, torch.tensor([float(bool(bad)), float(out.mean_inv_depth)], dtype=torch.float64,
-                                                      device=ctx.device))
+            shared = all_reduce_sum(ctx, torch.tensor([float(bool(bad)), float(out.mean_inv_depth),
+                                                       float(out.inv_depth_std)], dtype=torch.float64, device=ctx.device))
             if shared[0] > 0:
                 raise NonFiniteLossError(nonfinite_message(step + 1, terms, bad) if bad else
                                          f"step {step + 1}: a loss term of another rank became non-finite")
             optimizer.zero_grad(set_to_none=True)
-            out.total.backward()
+            objective.backward()
             bad_grads = non_finite_gradients(named_params)
             if bad_grads:
                 raise NonFiniteLossError(f"step {step + 1}: non-finite gradient in {bad_grads[0]} ({len(bad_grads)} "
@@ -373,17 +385,19 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
             optimizer.step()
             step += 1
             mean_inv_depth = float(shared[1]) / ctx.world_size
+            inv_depth_std = float(shared[2]) / ctx.world_size
             last = {"step": step, "epoch": epoch, **{k: float(v.detach()) for k, v in terms.items()},
-                    "mean_inv_depth": mean_inv_depth, "lr": optimizer.param_groups[0]["lr"],
+                    "mean_inv_depth": mean_inv_depth, "inv_depth_std": inv_depth_std, "lr": optimizer.param_groups[0]["lr"],
                     "seconds": time.perf_counter() - started}
             if logger is not None and (step % s.log_every == 0 or step == total_steps):
                 logger.step(last)
             bar.update(1)
             bar.set_postfix(loss=f"{last['total']:.4f}", inv_depth=f"{mean_inv_depth:.3f}")
             collapse.update(step, mean_inv_depth)
+            saturation.update(step, mean_inv_depth, inv_depth_std)
             if ctx.is_main and (step % s.checkpoint_every == 0 or step == total_steps):
                 payload = _checkpoint_payload(cfg, depth_net, strategy, optimizer, step, steps_per_epoch,
-                                              global_batch, len(dataset), collapse)
+                                              global_batch, len(dataset), collapse, saturation)
                 save_checkpoint(ckpt_dir / checkpoint_name(step), payload)
                 prune_checkpoints(ckpt_dir, s.keep_checkpoints)
             if vset is not None and ((s.validate_every and step % s.validate_every == 0) or step == total_steps):

@@ -79,7 +79,9 @@ def test_rrd_is_moved_to_rerun_file_when_asked(synth_root: Path, tmp_path: Path)
 def test_rerun_live_streams_to_a_viewer_url(synth_root: Path, tmp_path: Path) -> None:
     """``--rerun live --rerun-url``: the frames reach a gRPC server (``rerun --save``: the rerun
     CLI listening for SDK connections and streaming what it receives to an .rrd, no window)."""
+    import os
     import shutil
+    import signal
     import socket
     import subprocess
     import sys
@@ -94,8 +96,10 @@ def test_rerun_live_streams_to_a_viewer_url(synth_root: Path, tmp_path: Path) ->
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     received = tmp_path / "received.rrd"
+    # Its own process group: the `rerun` entry point starts the native viewer binary as a child,
+    # and both must go when the test ends.
     server = subprocess.Popen([cli, "--save", str(received), "--port", str(port)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
@@ -120,6 +124,7 @@ def test_rerun_live_streams_to_a_viewer_url(synth_root: Path, tmp_path: Path) ->
                     break
             time.sleep(0.2)
     finally:
-        server.kill()  # it ignores SIGTERM while a client may still come; the file is streamed
+        # It ignores SIGTERM while a client may still come; the file is streamed as it arrives.
+        os.killpg(server.pid, signal.SIGKILL)
         server.wait(timeout=10)
     assert {"/world", "/world/camera", "/world/camera/image", "/world/camera/depth", "/plots/fps"} <= frames

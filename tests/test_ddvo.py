@@ -122,7 +122,8 @@ def test_agrees_with_numpy_dvo(pair):
     ref, depth, src, T_gt = pair
     T_torch = track(ref, depth, src, DdvoTorchConfig(levels=5, iterations=20)).T_src_ref[0].numpy()
     result = estimate_relative_pose(ref, depth, src, K_SMALL,
-                                    DvoConfig(huber_delta=0.0, pixel_fraction=1.0, convergence=1e-8, max_iterations=50))
+                                    DvoConfig(huber_delta=0.0, pixel_fraction=1.0, convergence=1e-8, max_iterations=50,
+                                              max_depth_gradient=0.0))
     assert result.success
     t_diff, r_diff = pose_error(T_torch, result.T_cur_ref)
     assert t_diff < 2e-5 and r_diff < 2e-4, (t_diff, r_diff)

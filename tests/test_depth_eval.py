@@ -17,6 +17,7 @@ from training.depth_eval import (
     kitti_object_samples,
     lidar_depth_map,
     object_calib_projection,
+    odometry_samples,
     raw_calib_projection,
     read_velodyne,
 )
@@ -121,3 +122,32 @@ def test_vo_eval_depth_on_a_checkpoint(tmp_path: Path) -> None:
     doc = json.loads(out.read_text())
     assert doc["protocol"] == "eigen" and len(doc["per_image"]) == 3
     assert 0.0 < doc["mean"]["abs_rel"] < 5.0 and 0.0 <= doc["mean"]["a1"] <= 1.0
+
+
+def test_odometry_samples_read_gt_depth_and_a_stereo_reference(tmp_path: Path) -> None:
+    """``--odometry``: depth_2/ as read, and SGBM stereo close to it (the reference used for real clips)."""
+    from training.cli_eval_depth import main
+    from training.nets import DepthNet
+    from vo.data.synth import ensure_sequence
+
+    root = ensure_sequence(tmp_path / "synth", "03", frames=6, progress=False)
+    gt = list(odometry_samples(root, "03", every=2))
+    stereo = list(odometry_samples(root, "03", reference="stereo", every=2))
+    assert len(gt) == len(stereo) == 3
+    for (image, depth), (image_s, depth_s) in zip(gt, stereo, strict=True):
+        np.testing.assert_array_equal(image, image_s)
+        assert image.shape == (128, 416, 3) and depth.shape == (128, 416)
+        assert (depth_s > 0).mean() > 0.5
+        metrics = evaluate_image(depth, np.where(depth_s > 0, depth_s, np.nan), median_scaling=False)
+        assert metrics.abs_rel < 0.1  # metric stereo without scaling: the calib baseline is right
+    with pytest.raises(DataError, match="unknown depth reference"):
+        next(odometry_samples(root, "03", reference="lidar"))
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "model.pt"
+    torch.save({"depth_net": DepthNet(width=0.125).state_dict(), "width": 0.125, "input_size": [32, 104]}, ckpt)
+    out = tmp_path / "eval.json"
+    assert main(["--model", str(ckpt), "--odometry", str(root), "--seq", "03", "--reference", "stereo",
+                 "--every", "3", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["reference"] == "stereo" and len(doc["per_image"]) == 2 and doc["mean"]["abs_rel"] > 0.0

@@ -164,3 +164,46 @@ def test_pyramid_levels_are_consistent(reference_view):
     centre_u = (u - K2[0, 2]) / K2[0, 0] * K_416[0, 0] + K_416[0, 2]
     centre_v = (v - K2[1, 2]) / K2[1, 1] * K_416[1, 1] + K_416[1, 2]
     assert images[2][v, u] == pytest.approx(centre_v * 416 + centre_u, abs=1e-2)
+
+
+def test_depth_edges_are_masked_and_planes_kept() -> None:
+    from vo.dvo import _depth_edges
+
+    H, W, cy, fy = 128, 416, 64.0, 350.0
+    rows = np.arange(H, dtype=np.float64)[:, None] * np.ones((1, W))
+    road = np.where(rows > cy, 1.65 * fy / np.maximum(rows - cy, 1e-9), 0.0)  # z = f h / (v - cy)
+    edges = _depth_edges(road, 0.05)
+    assert not edges[int(cy) + 21:].any()  # log z changes by 1/(v - cy) per row: under 0.05 from 20 rows down
+    step = np.full((H, W), 10.0)
+    step[:, W // 2:] = 30.0
+    edges = _depth_edges(step * 3.7, 0.05)  # unit-free: any scale of the depth gives the same mask
+    assert edges[:, W // 2 - 2: W // 2].all() and edges.sum() == 2 * (H - 2)
+
+
+def test_masking_depth_edges_helps_with_blurred_depth(tmp_path) -> None:
+    """A resized (blurred at its edges) ground-truth depth, as a network at half resolution gives:
+    DVO along a rendered street is markedly more accurate without the depth-edge pixels."""
+    import cv2
+
+    from vo.data.kitti import KittiOdometrySequence
+    from vo.data.synth import ensure_sequence
+    from vo.eval.snippet import snippet_ate
+    from vo.tracking import Tracker, TrackingConfig
+
+    seq = KittiOdometrySequence(ensure_sequence(tmp_path, "02", frames=60, progress=False), "02", with_depth=True)
+    frames = [seq[i] for i in range(len(seq))]
+    gt = np.stack([f.T_world_cam_gt for f in frames])
+
+    def blurred(depth: np.ndarray) -> np.ndarray:
+        h, w = depth.shape
+        return cv2.resize(cv2.resize(depth, (w // 2, h // 2), interpolation=cv2.INTER_AREA), (w, h))
+
+    errors = {}
+    for threshold in (0.0, 0.05):
+        tracker = Tracker(frames[0].K, TrackingConfig(dvo=DvoConfig(max_depth_gradient=threshold)))
+        for i, f in enumerate(frames):
+            tracker.track(i, f.timestamp, cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY), blurred(f.depth))
+        poses = tracker.finish()
+        errors[threshold] = float(np.mean(snippet_ate(gt, np.stack([poses[i] for i in range(len(frames))])).errors))
+    print(f"snippet ATE with blurred depth: all pixels {errors[0.0]:.4f} m, depth edges masked {errors[0.05]:.4f} m")
+    assert errors[0.05] < 0.6 * errors[0.0]

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from dvo_scene import K_416, PlaneWorld, ate_rmse, forward_trajectory
 
+from vo.errors import ConfigError
 from vo.geometry import se3_inverse
 from vo.scale import align_depth_scale, ground_plane_height
 from vo.tracking import Tracker, TrackingConfig
@@ -77,11 +78,12 @@ def test_tracking_lost_restarts_from_motion_model(sequence):
 
 
 def test_random_depth_scale_per_frame_gives_one_trajectory_scale(sequence):
-    """Each frame's depth comes with its own random scale (as a monocular network's would)."""
+    """keyframe_scale="align": each frame's depth comes with its own random scale (as a network
+    trained with per-image normalisation and no scale anchor could give)."""
     gt, frames = sequence
     rng = np.random.default_rng(7)
     scales = rng.uniform(0.25, 4.0, FRAMES)
-    _, out, est = _run(frames, depth_scales=scales)
+    _, out, est = _run(frames, config=TrackingConfig(keyframe_scale="align"), depth_scales=scales)
     assert all(f.dvo_ok for f in out)
     ate_sim3, fitted = ate_rmse(est, gt, with_scale=True)
     assert ate_sim3 < 0.002 * _path_length(gt)
@@ -104,6 +106,29 @@ def test_camera_height_gives_metric_scale(sequence):
     assert all(f.scale == pytest.approx(unit, rel=0.02) for f in out if f.is_keyframe)
     ate, _ = ate_rmse(est, gt, with_scale=False)
     assert ate < 0.005 * _path_length(gt)
+
+
+def test_source_scale_does_not_drift_with_distance_dependent_depth_error(sequence):
+    """Depth that compresses distance (z^0.8, the typical error of a learned depth map): chaining
+    keyframe alignments compounds it into a drifting scale; the source's own scale does not."""
+    gt, frames = sequence
+    distorted = [(image, np.where(depth > 0, depth**0.8, 0.0)) for image, depth in frames]
+    errors = {}
+    for mode in ("source", "align"):
+        _, out, est = _run(distorted, config=TrackingConfig(keyframe_scale=mode))
+        scales = [f.scale for f in out if f.is_keyframe]
+        errors[mode] = ate_rmse(est, gt, with_scale=True)[0]
+        print(f"{mode}: keyframe scales {np.round(scales, 3)}, ATE after Sim(3) {errors[mode]:.4f} m")
+        if mode == "source":
+            assert scales == [1.0] * len(scales)
+    assert errors["source"] < 0.5 * errors["align"]
+
+
+def test_camera_height_must_be_positive():
+    with pytest.raises(ConfigError, match="camera_height must be positive"):
+        TrackingConfig(camera_height=-1.65)
+    with pytest.raises(ConfigError, match="keyframe_scale must be one of"):
+        TrackingConfig(keyframe_scale="median")
 
 
 def test_keyframe_points_lie_on_the_world(sequence, world):

@@ -28,7 +28,7 @@ from training.trainer import build_models, evaluate_loss, train
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "training" / "configs"
-STEPS = 60
+STEPS = 200
 #: Learning rates for a short test run. The configs (and the paper, section 5) use 1e-4; the
 #: Pose-CNN runs (and the hybrid fine-tuning) use 1e-3 here only so that they learn within STEPS;
 #: DDVO from scratch keeps the paper's 1e-4 (at 1e-3 its tiny network overshoots on this clip).
@@ -36,10 +36,10 @@ TEST_LR = {"baseline": 1e-3, "posecnn": 1e-3, "hybrid": 1e-3, "ddvo": 1e-4}
 
 
 def _overrides(root: Path, **extra: object) -> list[str]:
-    """A tiny setting: one synthetic world at 104x32, width 1/8 networks, one CPU thread."""
+    """A tiny setting: one synthetic world at 208x64, width 1/8 networks, one CPU thread."""
     values = {
         "data.source": "synthetic", "data.root": root / "synth", "data.sequences": "[50]", "data.cameras": "[2]",
-        "data.synth_frames": 20, "data.height": 32, "data.width": 104, "data.cache_dir": root / "cache",
+        "data.synth_frames": 20, "data.height": 64, "data.width": 208, "data.cache_dir": root / "cache",
         "model.width": 0.125, "model.pose_width": 0.25, "schedule.batch_size": 2, "schedule.threads": 1,
         "schedule.steps": STEPS, "schedule.checkpoint_every": 1000, "schedule.device": "cpu",
     }
@@ -87,10 +87,10 @@ def test_training_lowers_the_photometric_loss(trained, workdir: Path, name: str)
     before = _loss_of(cfg, None, workdir / "cache")  # seeded initial weights (hybrid: the posecnn checkpoint)
     after = _loss_of(cfg, summary.checkpoint, workdir / "cache")
     print(f"{name}: photometric loss {before:.4f} -> {after:.4f}")
-    assert after < 0.98 * before
+    assert after < 0.9 * before
     ckpt = torch.load(summary.checkpoint, weights_only=True)
     assert ckpt["step"] == STEPS and ckpt["config"]["model"]["pose"] == cfg.model.pose
-    assert ckpt["input_size"] == [32, 104] and ckpt["width"] == 0.125
+    assert ckpt["input_size"] == [64, 208] and ckpt["width"] == 0.125
     assert (ckpt["pose_net"] is None) == (name == "ddvo")
     log = (workdir / name / "train_log.csv").read_text().splitlines()
     assert log[0].split(",")[:6] == ["step", "epoch", "total", "photometric", "smoothness", "mean_inv_depth"]
@@ -176,6 +176,22 @@ def _nan_in(term: str):
         return dataclasses.replace(out, terms=terms, total=out.total + terms[term])
 
     return wrapped
+
+
+def test_lr_schedule_is_a_function_of_the_step(trained, workdir: Path) -> None:
+    from training.config import OptimConfig
+
+    optim = OptimConfig(lr=3e-4, lr_decay_at=0.75)
+    assert optim.lr_at(0, 100) == optim.lr_at(74, 100) == 3e-4 and optim.lr_at(75, 100) == pytest.approx(3e-5)
+    assert OptimConfig(lr=1e-4).lr_at(99, 100) == 1e-4  # default: constant, as in the paper
+    with pytest.raises(ValueError, match="lr_decay_at"):
+        OptimConfig(lr_decay_at=1.0)
+    cfg = load_train_config(CONFIGS / "posecnn.yaml", _overrides(workdir, **{
+        "schedule.steps": 4, "optim.lr": 1e-3, "optim.lr_decay_at": 0.5, "optim.lr_decay_factor": 0.2}))
+    train(cfg, workdir / "lr_schedule", progress=False)
+    rows = (workdir / "lr_schedule" / "train_log.csv").read_text().splitlines()
+    column = rows[0].split(",").index("lr")
+    assert [float(r.split(",")[column]) for r in rows[1:]] == pytest.approx([1e-3, 1e-3, 2e-4, 2e-4])
 
 
 def test_nan_guard_names_the_term(trained, workdir: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -4,12 +4,13 @@ Usage: python tools/bench_depth_inference.py [--widths 1.0 0.5 0.25] [--runs 10]
        [--frames synthetic|DIR] [--checkpoint W=PATH ...] [--json bench.json]
 
 For each width multiplier the network (random weights, seed 0, unless a checkpoint is given for
-that width) is exported with vo-export's code at the training size 416x128 (self-check included),
+that width) is exported with vo-export's code (self-check included),
 converted to fp16 and quantised to int8 (calibrated on the first --calib-count frames). It then
 measures, batch 1, with --threads threads for torch (``torch.set_num_threads``) and onnxruntime
 (``intra_op_num_threads``), the median ms per frame of --runs rounds after --warmup rounds (each
-round runs torch and the three onnxruntime models once in turn, so load changes hit all) at 416x128
-and at full KITTI size 1242x375 (the network takes any size); and, on the frames not used for
+round runs torch and the three onnxruntime models once in turn, so load changes hit all) at the
+size it was trained at (what vo-run feeds it), at 416x128 and at full KITTI size 1242x375 (the
+network takes any size); and, on the frames not used for
 calibration, each variant's abs rel against the fp32 depth after median scaling (and against
 ground truth when the frames have depth). With ``--profile`` it also prints onnxruntime's time per
 operator type for fp32 at 416x128 (where the time goes).
@@ -33,6 +34,7 @@ from collections.abc import Callable  # noqa: E402
 from functools import partial  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
@@ -103,8 +105,6 @@ def network(width: float, checkpoints: dict[float, Path]) -> LoadedDepthNet:
 
 def bench_width(width: float, args: argparse.Namespace, frames, checkpoints: dict[float, Path], tmp: Path) -> dict:
     loaded = network(width, checkpoints)
-    if loaded.input_size != TRAIN_HW:
-        raise SystemExit(f"{checkpoints[width]}: trained at {loaded.input_size}, the benchmark needs {TRAIN_HW}")
     params = sum(p.numel() for p in loaded.net.parameters())
     fp32 = tmp / f"w{width}.onnx"
     export_depth_onnx(loaded, fp32, real_images=frames.images[:2])
@@ -113,11 +113,15 @@ def bench_width(width: float, args: argparse.Namespace, frames, checkpoints: dic
     paths = {"fp32": fp32, "fp16": convert_fp16(fp32, tmp / f"w{width}.fp16.onnx"),
              "int8": quantize_int8(fp32, tmp / f"w{width}.int8.onnx", normalize_images(calib.images, props),
                                    calibration_source=frames.source, progress=False)}
-    x_eval = normalize_images(held_out.images, props)
+    h, w = loaded.input_size  # accuracy at the size the network runs at in vo-run
+    x_eval = normalize_images(np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA)
+                                        for im in held_out.images]), props)
     sessions = {name: make_session(p, args.threads) for name, p in paths.items()}
-    depth = {name: 1.0 / predict_inverse_depth(s, x_eval) for name, s in sessions.items()}
+    H0, W0 = held_out.images.shape[1:3]  # depth back at the frames' (and their ground truth's) size
+    depth = {name: np.stack([cv2.resize(d, (W0, H0), interpolation=cv2.INTER_LINEAR)
+                             for d in 1.0 / predict_inverse_depth(s, x_eval)]) for name, s in sessions.items()}
     rows = []
-    for hw in (TRAIN_HW, FULL_HW):
+    for hw in dict.fromkeys((loaded.input_size, TRAIN_HW, FULL_HW)):
         rng = np.random.default_rng(0)
         x = rng.standard_normal((1, 3, *hw), dtype=np.float32)
         x_torch = torch.from_numpy(x)

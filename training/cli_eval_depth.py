@@ -3,6 +3,8 @@
     vo-eval-depth --model runs/hybrid/checkpoints/step_00100000.pt --kitti-object ../shared/data/kitti_object
     vo-eval-depth --model model.onnx --eigen-split eigen_test_files.txt --raw-root /data/kitti_raw
     vo-eval-depth --model model.onnx --list pairs.txt --protocol make3d     # lines: IMAGE DEPTH.png
+    vo-eval-depth --model model.onnx --odometry ~/.cache/ddvo-vo/synthetic --seq 01 --every 10
+    vo-eval-depth --model model.onnx --odometry ../shared/data/kitti --seq 06 --camera 0 --reference stereo
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
         evaluate_predictor,
         kitti_object_samples,
         list_file_samples,
+        odometry_samples,
     )
     from training.depth_predict import load_predictor
     from vo.trajectory_io import atomic_write_text
@@ -33,7 +36,13 @@ def main(argv: list[str] | None = None) -> int:
     src.add_argument("--list", type=Path, help="list file: 'IMAGE DEPTH.png' or 'IMAGE SCAN.bin CALIB.txt' per line")
     src.add_argument("--kitti-object", type=Path, help="KITTI object layout (image_2/, velodyne/, calib/): LiDAR ground truth")
     src.add_argument("--eigen-split", type=Path, help="Eigen test list (date/drive frame side); needs --raw-root")
+    src.add_argument("--odometry", type=Path, help="KITTI odometry root (sequences/NN/); needs --seq")
     parser.add_argument("--raw-root", type=Path, help="KITTI raw root for --eigen-split (images, velodyne_points, calib)")
+    parser.add_argument("--seq", help="sequence id for --odometry, e.g. 01")
+    parser.add_argument("--camera", type=int, default=2, help="camera of --odometry (default 2; 0 for grey KITTI)")
+    parser.add_argument("--reference", choices=("gt", "stereo"), default="gt",
+                        help="reference depth for --odometry: gt = depth_N/ PNGs, stereo = SGBM on the stereo pair")
+    parser.add_argument("--every", type=int, default=1, help="evaluate every N-th frame of --odometry (default 1)")
     parser.add_argument("--protocol", choices=("eigen", "make3d"), default="eigen",
                         help="eigen: Garg crop, 1e-3..80 m; make3d: central crop, < 70 m (both median-scaled)")
     parser.add_argument("--device", default="cpu", help="torch device for checkpoints (cpu, cuda)")
@@ -41,18 +50,26 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.eigen_split and not args.raw_root:
         raise ConfigError("--eigen-split needs --raw-root")
+    if args.odometry and not args.seq:
+        raise ConfigError("--odometry needs --seq (e.g. --seq 01)")
     if args.list:
         samples = list_file_samples(args.list)
     elif args.kitti_object:
         samples = kitti_object_samples(args.kitti_object)
+    elif args.odometry:
+        samples = odometry_samples(args.odometry, args.seq, camera=args.camera, reference=args.reference,
+                                   every=args.every)
     else:
         samples = eigen_raw_samples(args.eigen_split, args.raw_root)
     predict = load_predictor(args.model, args.device)
     mean, per_image = evaluate_predictor(tqdm(samples, desc="eval", unit="image"), predict, protocol=args.protocol)
-    print(f"{args.protocol} protocol, {sum(m is not None for m in per_image)} images:")
+    reference = f", {args.reference} reference depth" if args.odometry else ""
+    print(f"{args.protocol} protocol{reference}, {sum(m is not None for m in per_image)} images:")
     print(mean.format_table())
     if args.out:
-        doc = {"protocol": args.protocol, "model": str(args.model), "mean": mean.to_dict(),
+        doc = {"protocol": args.protocol, "model": str(args.model), "alignment": "per-image median scaling",
+               **({"reference": args.reference, "sequence": args.seq, "every": args.every} if args.odometry else {}),
+               "mean": mean.to_dict(),
                "per_image": [None if m is None else m.to_dict() for m in per_image]}
         atomic_write_text(args.out, json.dumps(doc, indent=2))
     return 0

@@ -63,10 +63,22 @@ class OptimConfig:
     betas: tuple[float, ...] = (0.9, 0.999)  # Adam beta1, beta2
     weight_decay: float = 0.0  # L2 penalty (paper: none)
     scale_anchor_weight: float = 0.01  # weight of log(mean raw inverse depth / 5.01)^2 per map and scale, keeps the sigmoid unsaturated (not in the paper; 0 = off)
+    lr_decay_at: float = 0.0  # fraction of the run's steps after which lr is multiplied by lr_decay_factor (a step schedule as in monodepth2; 0 = constant lr, as in the paper)
+    lr_decay_factor: float = 0.1  # the multiplier applied from lr_decay_at on
 
     def __post_init__(self) -> None:
         if self.scale_anchor_weight < 0:
             raise ValueError(f"optim.scale_anchor_weight must be >= 0, got {self.scale_anchor_weight}")
+        if not 0.0 <= self.lr_decay_at < 1.0 or not 0.0 < self.lr_decay_factor <= 1.0:
+            raise ValueError(f"optim.lr_decay_at must be in [0, 1) and optim.lr_decay_factor in (0, 1], "
+                             f"got {self.lr_decay_at} and {self.lr_decay_factor}")
+
+    def lr_at(self, step: int, total_steps: int) -> float:
+        """Learning rate of step ``step`` (0-based) of ``total_steps``: a function of the step only, so
+        a resumed run follows the same schedule."""
+        if self.lr_decay_at > 0 and step >= self.lr_decay_at * total_steps:
+            return self.lr * self.lr_decay_factor
+        return self.lr
 
 
 @dataclass(frozen=True)
@@ -84,6 +96,7 @@ class ScheduleConfig:
     deterministic: bool = False  # torch.use_deterministic_algorithms (bit-exact reruns and resumes on CPU)
     device: str = "auto"  # auto (cuda if available) | cpu | cuda
     threads: int = 0  # torch CPU threads (0 = torch's default); 1 avoids OpenMP spinning on a shared CPU
+    flush_denormal: bool = True  # on CPU, flush subnormal floats to zero (torch.set_flush_denormal): a trained network's tiny activations and gradients otherwise take the slow subnormal path (measured 1.55x slower per step); values below 1.2e-38 become 0
 
 
 @dataclass(frozen=True)

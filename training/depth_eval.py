@@ -267,6 +267,40 @@ def list_file_samples(path: str | os.PathLike) -> Iterable[tuple[np.ndarray, np.
             raise DataError(f"{path}:{number}: expected 'IMAGE DEPTH.png' or 'IMAGE SCAN.bin CALIB.txt', got {line.strip()!r}")
 
 
+def odometry_samples(
+    root: str | os.PathLike,
+    seq: str,
+    *,
+    camera: int = 2,
+    reference: str = "gt",
+    every: int = 1,
+) -> Iterable[tuple[np.ndarray, np.ndarray]]:
+    """Every ``every``-th frame of a KITTI odometry sequence with reference depth.
+
+    ``reference``: ``"gt"`` reads ``depth_N/`` (synthetic sequences, or KITTI with projected depth);
+    ``"stereo"`` computes SGBM depth from the stereo pair (camera 0 with 1, or 2 with 3), for real
+    sequences without depth ground truth (a reference with stereo's own errors, say so when reporting).
+    """
+    from vo.data.images import to_rgb
+    from vo.data.kitti import KittiOdometrySequence
+
+    if reference not in ("gt", "stereo"):
+        raise DataError(f"unknown depth reference {reference!r}; use 'gt' or 'stereo'")
+    if every < 1:
+        raise DataError(f"every must be at least 1, got {every}")
+    sequence = KittiOdometrySequence(root, seq, camera=camera, with_right=reference == "stereo",
+                                     with_depth=reference == "gt")
+    stereo = None
+    if reference == "stereo":
+        from vo.depth.stereo import StereoDepthSource
+
+        stereo = StereoDepthSource()
+    for i in range(0, len(sequence), every):
+        frame = sequence[i]
+        gt = frame.depth if stereo is None else stereo.predict(frame).depth
+        yield to_rgb(frame.image), np.where(np.isfinite(gt), gt, 0.0).astype(np.float32)
+
+
 def eigen_raw_samples(split_file: str | os.PathLike, raw_root: str | os.PathLike) -> Iterable[tuple[np.ndarray, np.ndarray]]:
     """The Eigen test images (``date/drive frame side`` lines) with their projected LiDAR depth."""
     from vo.data.images import read_image, to_rgb

@@ -296,6 +296,8 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
     configure_determinism(s.deterministic, ctx.device)
     if s.threads > 0:
         torch.set_num_threads(s.threads)
+    if ctx.device.type == "cpu":
+        torch.set_flush_denormal(s.flush_denormal)
     ckpt_dir = out_dir / "checkpoints"
     existing = step_checkpoints(ckpt_dir)
     if existing and not resume:
@@ -376,6 +378,8 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
             if shared[0] > 0:
                 raise NonFiniteLossError(nonfinite_message(step + 1, terms, bad) if bad else
                                          f"step {step + 1}: a loss term of another rank became non-finite")
+            for group in optimizer.param_groups:
+                group["lr"] = cfg.optim.lr_at(step, total_steps)
             optimizer.zero_grad(set_to_none=True)
             objective.backward()
             bad_grads = non_finite_gradients(named_params)

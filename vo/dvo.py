@@ -74,6 +74,13 @@ class DvoConfig:
         max_condition: a weighted Hessian with a larger condition number is treated as singular.
         max_photometric_error: a final mean absolute residual above this (intensity units) is a
             failure: aligned natural images stay well below it, misaligned ones reach 40-60.
+        max_depth_gradient: reference pixels where the log depth changes by more than this per
+            pixel (central differences; ``max_depth_gradient * 2^l`` at level ``l``, whose pixels
+            are 2^l times wider) are not used; 0 uses them all. Depth edges are where the image
+            gradient, and so the pixel selection, is largest, and where a depth map is least
+            reliable: a predicted or resized one blends the two sides, so the warp of those
+            pixels is wrong on one side. In log depth the test is unit-free (relative depth works).
+            A plane stays in: the road's log depth changes by ``1 / (v - cy)`` per row.
     """
 
     levels: int = 5
@@ -87,6 +94,7 @@ class DvoConfig:
     max_condition: float = 1e10
     max_photometric_error: float = 35.0
     max_extrapolation: float = 3.0
+    max_depth_gradient: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -168,7 +176,18 @@ def _usable_levels(shape: tuple[int, int], config: DvoConfig) -> int:
     return levels
 
 
-def _build_level(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: DvoConfig) -> _Level:
+def _depth_edges(depth: np.ndarray, threshold: float) -> np.ndarray:
+    """Interior mask (H-2, W-2): |central-difference gradient of log depth| above ``threshold``,
+    or a neighbour without depth."""
+    valid = depth > 0
+    log_d = np.log(np.where(valid, depth, 1.0), dtype=np.float32)
+    gx = 0.5 * (log_d[1:-1, 2:] - log_d[1:-1, :-2])
+    gy = 0.5 * (log_d[2:, 1:-1] - log_d[:-2, 1:-1])
+    neighbours = valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1]
+    return ~neighbours | (np.hypot(gx, gy) > threshold)
+
+
+def _build_level(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: DvoConfig, level: int = 0) -> _Level:
     H, W = gray.shape
     fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
     # Central differences [-1/2, 0, 1/2], as in the official DDVO, on the interior only (the
@@ -177,6 +196,8 @@ def _build_level(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: Dvo
     gy = 0.5 * (gray[2:, 1:-1] - gray[:-2, 1:-1])
     mag = np.abs(gx) + np.abs(gy)
     usable = (depth[1:-1, 1:-1] > 0) & (mag > 0)
+    if config.max_depth_gradient > 0:
+        usable &= ~_depth_edges(depth, config.max_depth_gradient * 2**level)
     idx = np.flatnonzero(usable)
     keep = int(np.ceil(config.pixel_fraction * idx.size))
     if 0 < keep < idx.size and keep >= config.min_pixels:
@@ -235,7 +256,7 @@ class DvoReference:
         images = image_pyramid(gray, self.num_levels)
         depths = depth_pyramid(depth, self.num_levels)
         self.levels = [
-            _build_level(images[i], depths[i], pyramid_intrinsics(self.K, i), config)
+            _build_level(images[i], depths[i], pyramid_intrinsics(self.K, i), config, i)
             for i in range(self.num_levels)
         ]
 

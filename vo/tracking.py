@@ -3,9 +3,10 @@
 Every frame is tracked against the current keyframe (DVO initialised from a constant-velocity
 guess), and optionally against the keyframes before it (extra graph measurements). A frame
 becomes the new keyframe when too little of the keyframe stays in view or it moved too far
-(translation relative to the keyframe's median depth, or rotation). Its depth is then rescaled
-to the previous keyframe's geometry (:func:`vo.scale.align_depth_scale`), or to metres with the
-ground plane when a camera height is given, so the trajectory has one scale. When DVO fails the
+(translation relative to the keyframe's median depth, or rotation). Its depth is then taken at
+the source's scale (``keyframe_scale="source"``), rescaled to the previous keyframe's geometry
+(``"align"``, :func:`vo.scale.align_depth_scale`), or scaled to metres with the ground plane when
+a camera height is given, so the trajectory has one scale. When DVO fails the
 frame keeps the motion-model pose and is flagged; after ``lost_after`` failures in a row the
 current frame is made a keyframe at that pose so that tracking can restart.
 
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vo.dvo import DvoConfig, DvoReference, DvoResult
+from vo.errors import ConfigError
 from vo.geometry import orthonormalize, rotation_angle_deg, se3_inverse, strided_intrinsics, unproject
 from vo.graph import PoseGraph
 from vo.keyframe_map import KeyframeMap
@@ -29,6 +31,9 @@ from vo.pose_buffer import PoseBuffer
 from vo.scale import align_depth_scale, ground_plane_height
 
 logger = logging.getLogger(__name__)
+
+#: Values of ``TrackingConfig.keyframe_scale``.
+KEYFRAME_SCALES = ("source", "align")
 
 
 @dataclass(frozen=True)
@@ -52,11 +57,24 @@ class TrackingConfig:
             information.
         lost_after: consecutive DVO failures after which the current frame becomes a keyframe at
             its motion-model pose.
-        motion_information: information (per twist component, isotropic, before the graph's
-            ``information_scale``) of the motion-model measurement that links a failed frame to
-            the previous one in the graph: weak, it only keeps the graph determined.
+        motion_information: information of the motion-model measurement that links a failed
+            frame to the previous one in the graph, as a fraction of the information of the last
+            successful DVO measurement: weak, it only keeps the graph determined. Relative, so it
+            is in the same units as the measurements whatever the depth's unit (a fixed value was
+            1e-12 of a DVO measurement with relative-scale depth, and GTSAM refused the system
+            as indeterminate).
+        keyframe_scale: how a new keyframe's depth is put in the trajectory's unit (without
+            ``camera_height``). ``"source"``: as the depth source gives it (factor 1, or the
+            first keyframe's factor): right for metric depth (ground truth, stereo) and for a
+            learned model whose output scale is consistent from frame to frame, as our trained
+            models' is (the scale anchor holds each image's mean raw inverse depth). ``"align"``:
+            rescaled to agree with the previous keyframe's geometry
+            (:func:`vo.scale.align_depth_scale`), for sources whose scale changes from frame to
+            frame; each alignment inherits the depth's distance-dependent errors, so with
+            predicted depth the scale drifts (measured on held-out synthetic worlds 01-04 with the
+            default model: ATE after Sim(3) 2-16x that of ``"source"``).
         camera_height: camera height above the ground in metres; when set, every keyframe's
-            depth is scaled to metres with the ground plane (falling back to keyframe alignment
+            depth is scaled to metres with the ground plane (falling back to ``keyframe_scale``
             where no plane is found).
         scale_min_pixels: fewest co-visible pixels for a keyframe scale alignment; with fewer the
             previous keyframe's factor is reused.
@@ -75,11 +93,21 @@ class TrackingConfig:
     extra_keyframes: int = 1
     extra_finest_level: int = 0
     lost_after: int = 2
-    motion_information: float = 1.0
+    motion_information: float = 0.01
+    keyframe_scale: str = "source"
     camera_height: float | None = None
     scale_min_pixels: int = 100
     map_stride: int = 8
     map_keyframes: int = 30
+
+    def __post_init__(self) -> None:
+        if self.keyframe_scale not in KEYFRAME_SCALES:
+            raise ConfigError(f"tracking.keyframe_scale must be one of {', '.join(KEYFRAME_SCALES)}, "
+                              f"got {self.keyframe_scale!r}")
+        if not self.motion_information > 0:
+            raise ConfigError(f"tracking.motion_information must be positive, got {self.motion_information}")
+        if self.camera_height is not None and not self.camera_height > 0:
+            raise ConfigError(f"tracking.camera_height must be positive (metres), got {self.camera_height}")
 
 
 @dataclass(frozen=True)
@@ -140,6 +168,7 @@ class Tracker:
         self._prev: list[tuple[int, np.ndarray]] = []  # last two (index, T_world_cam)
         self._failures = 0
         self._last_scale = 1.0
+        self._last_information = np.eye(6)  # until the first DVO success
 
     @property
     def poses(self) -> dict[int, np.ndarray]:
@@ -257,9 +286,10 @@ class Tracker:
         self.graph.add_pose(index, T_world_cur)
         if result.success:
             self.graph.add_between(index, kf.index, result.T_cur_ref, result.information)
+            self._last_information = result.information
         else:
             prev_index, T_prev = self._prev[-1]
-            info = np.eye(6) * self.config.motion_information
+            info = self._last_information * self.config.motion_information
             self.graph.add_between(prev_index, index, se3_inverse(T_prev) @ T_world_cur, info)
 
     def _track_extra(self, index: int, gray: np.ndarray, T_world_cur: np.ndarray) -> None:
@@ -283,6 +313,8 @@ class Tracker:
     def _new_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, colour: np.ndarray | None,
                       T_world_cur: np.ndarray, prev: _Keyframe) -> float:
         scale = self._metric_scale(depth)
+        if scale is None and self.config.keyframe_scale == "source":
+            scale = self._last_scale
         if scale is None:
             scale = align_depth_scale(
                 prev.depth, se3_inverse(T_world_cur) @ prev.T_world_cam, depth, self.K,

@@ -1,0 +1,79 @@
+"""The shipped default depth model (vo/models/depth.onnx): present, small, self-describing, and
+still as good on a held-out synthetic world as its model card says."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from tests.conftest import shared_path
+from training.config import load_train_config
+from training.depth_eval import evaluate_predictor, odometry_samples
+from training.depth_predict import onnx_predictor
+from vo.config import config_to_dict
+from vo.depth import DEFAULT_MODEL_PATH, make_depth_source
+from vo.depth.onnx_model import OnnxDepthSource
+
+REPO = Path(__file__).resolve().parents[1]
+CARD = DEFAULT_MODEL_PATH.with_name("MODEL_CARD.md")
+#: Held-out world for the quality check (not a training world, 50-99).
+WORLD = "05"
+#: The card reports abs rel 0.097-0.133 on held-out worlds 01-09 (200 frames, every 10th); these
+#: first 100 frames of world 05 gave 0.164. A regression (wrong normalisation or input size, a
+#: mis-exported or much less trained model: the training's validation world went 0.245 -> 0.211 ->
+#: 0.157 at steps 2000, 4000, 6000 of 18000) fails.
+MAX_ABS_REL = 0.2
+
+
+def test_the_model_is_shipped_small_and_documented() -> None:
+    assert DEFAULT_MODEL_PATH.is_file(), f"{DEFAULT_MODEL_PATH} missing"
+    assert DEFAULT_MODEL_PATH.stat().st_size < 25 * 2**20
+    assert not DEFAULT_MODEL_PATH.with_suffix(".onnx.data").exists()  # one self-contained file
+    meta = ort.InferenceSession(str(DEFAULT_MODEL_PATH), providers=["CPUExecutionProvider"]).get_modelmeta()
+    props = meta.custom_metadata_map
+    config = json.loads(props["ddvo.train_config"])
+    sequences = [int(s) for s in config["data"]["sequences"]]
+    assert config["data"]["source"] == "synthetic" and all(50 <= s <= 99 for s in sequences)
+    assert int(config["data"]["val_sequence"]) >= 50
+    assert (int(props["ddvo.input_height"]), int(props["ddvo.input_width"])) == (
+        config["data"]["height"], config["data"]["width"])
+    assert props["ddvo.git_revision"] and CARD.is_file()
+    # The recipe in the repository is exactly what trained the shipped model.
+    recipe = load_train_config(REPO / "training" / "configs" / "default_model.yaml", [])
+    assert json.loads(json.dumps(config_to_dict(recipe))) == config
+    assert int(props["ddvo.train_step"]) == recipe.schedule.steps
+    assert isinstance(make_depth_source("model"), OnnxDepthSource)
+
+
+@pytest.mark.slow
+def test_held_out_world_depth_quality(tmp_path: Path) -> None:
+    from vo.data.synth import ensure_sequence
+
+    root = ensure_sequence(tmp_path / "synth", WORLD, frames=100, progress=False)
+    mean, per_image = evaluate_predictor(odometry_samples(root, WORLD, every=10), onnx_predictor(DEFAULT_MODEL_PATH))
+    print(f"default model on held-out world {WORLD}: abs rel {mean.abs_rel:.3f}, a1 {mean.a1:.3f}")
+    assert len(per_image) == 10 and all(m is not None for m in per_image)
+    assert mean.abs_rel < MAX_ABS_REL and mean.a1 > 0.7
+    assert np.isfinite([m.abs_rel for m in per_image]).all()
+
+
+@pytest.mark.slow
+def test_vo_run_on_the_real_clip_uses_it_by_default(tmp_path: Path) -> None:
+    """``vo-run`` on real KITTI without ``--depth``: the default model, end to end. Its grey
+    frames lose tracking for two frames near the end; the run must go on (a motion-model edge in
+    fixed units once made GTSAM refuse the graph as indeterminate)."""
+    from vo.cli.run import main
+
+    out = tmp_path / "run"
+    assert main(["--root", str(shared_path("kitti")), "--seq", "06", "--camera", "0", "--out", str(out),
+                 "--no-progress", "--rerun", "off"]) == 0
+    info = json.loads((out / "run.json").read_text())
+    assert info["depth"] == "model" and info["num_frames"] == 51
+    evaluation = json.loads((out / "eval.json").read_text())
+    print(f"real clip, default model: ATE after Sim(3) {evaluation['ate_rmse_m[sim3]']:.3f} m over "
+          f"{evaluation['gt_path_length_m']:.1f} m")
+    assert evaluation["ate_rmse_m[sim3]"] < 0.06 * evaluation["gt_path_length_m"]

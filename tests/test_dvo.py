@@ -185,6 +185,7 @@ def test_masking_depth_edges_helps_with_blurred_depth(tmp_path) -> None:
     DVO along a rendered street is markedly more accurate without the depth-edge pixels."""
     import cv2
 
+    from vo.data.images import to_gray
     from vo.data.kitti import KittiOdometrySequence
     from vo.data.synth import ensure_sequence
     from vo.eval.snippet import snippet_ate
@@ -202,7 +203,7 @@ def test_masking_depth_edges_helps_with_blurred_depth(tmp_path) -> None:
     for threshold in (0.0, 0.05):
         tracker = Tracker(frames[0].K, TrackingConfig(dvo=DvoConfig(max_depth_gradient=threshold)))
         for i, f in enumerate(frames):
-            tracker.track(i, f.timestamp, cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY), blurred(f.depth))
+            tracker.track(i, f.timestamp, to_gray(f.image), blurred(f.depth))
         poses = tracker.finish()
         errors[threshold] = float(np.mean(snippet_ate(gt, np.stack([poses[i] for i in range(len(frames))])).errors))
     print(f"snippet ATE with blurred depth: all pixels {errors[0.0]:.4f} m, depth edges masked {errors[0.05]:.4f} m")

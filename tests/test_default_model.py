@@ -22,10 +22,10 @@ REPO = Path(__file__).resolve().parents[1]
 CARD = DEFAULT_MODEL_PATH.with_name("MODEL_CARD.md")
 #: Held-out world for the quality check (not a training world, 50-99).
 WORLD = "05"
-#: The card reports abs rel 0.097-0.133 on held-out worlds 01-09 (200 frames, every 10th); these
-#: first 100 frames of world 05 gave 0.164. A regression (wrong normalisation or input size, a
-#: mis-exported or much less trained model: the training's validation world went 0.245 -> 0.211 ->
-#: 0.157 at steps 2000, 4000, 6000 of 18000) fails.
+#: The card reports abs rel 0.087-0.123 on held-out worlds 01-09 (200 frames, every 10th); these
+#: first 100 frames of world 05 gave 0.136 (0.164 before the stage-2 fine-tuning). A regression
+#: (wrong normalisation or input size, a mis-exported or much less trained model: stage 1's
+#: validation world went 0.245 -> 0.211 -> 0.157 at steps 2000, 4000, 6000 of 18000) fails.
 MAX_ABS_REL = 0.2
 
 
@@ -42,10 +42,19 @@ def test_the_model_is_shipped_small_and_documented() -> None:
     assert (int(props["ddvo.input_height"]), int(props["ddvo.input_width"])) == (
         config["data"]["height"], config["data"]["width"])
     assert props["ddvo.git_revision"] and CARD.is_file()
-    # The recipe in the repository is exactly what trained the shipped model.
-    recipe = load_train_config(REPO / "training" / "configs" / "default_model.yaml", [])
-    assert json.loads(json.dumps(config_to_dict(recipe))) == config
-    assert int(props["ddvo.train_step"]) == recipe.schedule.steps
+    # The recipe in the repository is exactly what trained the shipped model: stage 2 (the hybrid
+    # fine-tuning, whose config the model stores) from stage 1's last checkpoint.
+    configs = REPO / "training" / "configs"
+    stage1 = load_train_config(configs / "default_model.yaml", [])
+    stage2 = load_train_config(configs / "default_model_finetune.yaml", [])
+    expected = json.loads(json.dumps(config_to_dict(stage2)))
+    init = Path(config["model"].pop("init_checkpoint"))
+    assert init.name == Path(expected["model"].pop("init_checkpoint")).name == f"step_{stage1.schedule.steps:08d}.pt"
+    assert config == expected
+    assert int(props["ddvo.train_step"]) == stage2.schedule.steps
+    assert (stage1.model.pose, stage2.model.pose) == ("posecnn", "hybrid")
+    assert (stage1.model.width, stage1.model.pose_width) == (stage2.model.width, stage2.model.pose_width)
+    assert stage1.data == stage2.data
     assert isinstance(make_depth_source("model"), OnnxDepthSource)
 
 

@@ -72,7 +72,7 @@ class TrackingConfig:
             (:func:`vo.scale.align_depth_scale`), for sources whose scale changes from frame to
             frame; each alignment inherits the depth's distance-dependent errors, so with
             predicted depth the scale drifts (measured on held-out synthetic worlds 01-04 with the
-            default model: ATE after Sim(3) 2-16x that of ``"source"``).
+            default model: ATE after Sim(3) 2-13x that of ``"source"``).
         camera_height: camera height above the ground in metres; when set, every keyframe's
             depth is scaled to metres with the ground plane (falling back to ``keyframe_scale``
             where no plane is found).

@@ -1,10 +1,13 @@
-# The recipe of the shipped default depth model (vo/models/depth.onnx, see vo/models/MODEL_CARD.md):
-# the "posecnn" configuration (Pose-CNN + inverse-depth normalisation, paper section 5.1) on rendered
-# synthetic worlds, sized for a 2-core CPU. tests/test_default_model.py checks that this file gives
-# exactly the training config stored in the shipped model.
+# Stage 1 of the recipe of the shipped default depth model (vo/models/depth.onnx, see
+# vo/models/MODEL_CARD.md): the "posecnn" configuration (Pose-CNN + inverse-depth normalisation,
+# paper section 5.1) on rendered synthetic worlds, sized for a 2-core CPU. Stage 2
+# (default_model_finetune.yaml) fine-tunes its last checkpoint with DDVO. tests/test_default_model.py
+# checks stage 2's file against the config stored in the shipped model, and that this one has its
+# data, network widths and the step of the checkpoint stage 2 starts from.
 #
 #   vo-train --config training/configs/default_model.yaml --out runs/default_model
-#   vo-export runs/default_model/checkpoints/step_00018000.pt --out vo/models/depth.onnx
+#   vo-train --config training/configs/default_model_finetune.yaml --out runs/default_model_finetune
+#   vo-export runs/default_model_finetune/checkpoints/step_00007000.pt --out vo/models/depth.onnx
 data:
   source: synthetic               # rendered on first use into $VO_CACHE_DIR/synthetic (~/.cache/ddvo-vo/synthetic)
   root: ""

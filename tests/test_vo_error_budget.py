@@ -1,0 +1,74 @@
+"""tools/vo_error_budget.py: its oracle depth maps isolate what they claim to (shape, scale, pixels)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vo.data.frame import Frame
+from vo.depth.base import DepthMap
+
+TOOL = Path(__file__).resolve().parents[1] / "tools" / "vo_error_budget.py"
+
+
+@pytest.fixture(scope="module")
+def budget():
+    spec = importlib.util.spec_from_file_location("vo_error_budget", TOOL)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture
+def depths() -> tuple[np.ndarray, np.ndarray]:
+    """Rendered depth g and a prediction p with a wrong unit (x0.02), a compressed range and noise."""
+    rng = np.random.default_rng(0)
+    g = rng.uniform(2.0, 60.0, (32, 48)).astype(np.float32)
+    g[0, :5] = 0.0  # unknown
+    p = (0.02 * np.where(g > 0, g, 1.0) ** 0.9 * rng.lognormal(0.0, 0.05, g.shape)).astype(np.float32)
+    return p, g
+
+
+def test_model_shape_has_the_frames_exact_scale(budget, depths):
+    p, g = depths
+    out = budget.VARIANTS["model-shape"](p, g)
+    known = g > 0
+    assert np.median(g[known] / out[known]) == pytest.approx(1.0, abs=1e-5)
+    np.testing.assert_allclose(out / p, (out / p).flat[0], rtol=1e-5)  # p's shape, rescaled only
+
+
+def test_model_scale_has_exact_shape_and_the_models_unit(budget, depths):
+    p, g = depths
+    out = budget.VARIANTS["model-scale"](p, g)
+    known = g > 0
+    ratio = out[known] / g[known]
+    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-5)  # g's shape
+    assert ratio[0] == pytest.approx(1.0 / np.median(g[known] / p[known]), rel=1e-5)  # in the model's unit
+
+
+def test_within_5_percent_keeps_exactly_the_close_pixels(budget, depths):
+    p, g = depths
+    out = budget.VARIANTS["model-within-5%"](p, g)
+    s = np.median(g[g > 0] / p[g > 0])
+    close = (g > 0) & (np.abs(s * p - g) <= 0.05 * g)
+    assert 0.1 < close.mean() < 0.9  # the fixture leaves both kinds
+    np.testing.assert_array_equal(out > 0, close)
+    np.testing.assert_allclose(out[close], s * p[close], rtol=1e-5)
+
+
+def test_oracle_source_combines_the_models_prediction_with_the_frames_depth(budget, depths):
+    p, g = depths
+
+    class FixedModel:
+        def predict(self, frame: Frame) -> DepthMap:
+            return DepthMap.from_depth(p, metric=False)
+
+    frame = Frame(index=0, timestamp=0.0, image=np.zeros(g.shape, np.uint8), K=np.eye(3), depth=g)
+    source = budget.OracleDepthSource(FixedModel(), "model-shape")
+    out = source.predict(frame)
+    assert source.needs_gt_depth and not out.metric
+    np.testing.assert_allclose(out.depth, budget.VARIANTS["model-shape"](p, g), rtol=1e-6)
+    assert source.scales == [pytest.approx(float(np.median(g[g > 0] / p[g > 0])), rel=1e-5)]

@@ -32,9 +32,19 @@ def depths() -> tuple[np.ndarray, np.ndarray]:
     return p, g
 
 
+def _variant(budget, name: str, p: np.ndarray, g: np.ndarray) -> np.ndarray:
+    return budget.VARIANTS[name](p, g, budget.frame_scale(p, g))
+
+
+def test_frame_scale_is_the_median_ratio_over_known_pixels(budget, depths):
+    p, g = depths
+    assert budget.frame_scale(p, g) == pytest.approx(float(np.median(g[g > 0] / p[g > 0])), rel=1e-6)
+    assert budget.frame_scale(p, g) == pytest.approx(50.0, rel=0.5)  # undoes the fixture's x0.02
+
+
 def test_model_shape_has_the_frames_exact_scale(budget, depths):
     p, g = depths
-    out = budget.VARIANTS["model-shape"](p, g)
+    out = _variant(budget, "model-shape", p, g)
     known = g > 0
     assert np.median(g[known] / out[known]) == pytest.approx(1.0, abs=1e-5)
     np.testing.assert_allclose(out / p, (out / p).flat[0], rtol=1e-5)  # p's shape, rescaled only
@@ -42,7 +52,7 @@ def test_model_shape_has_the_frames_exact_scale(budget, depths):
 
 def test_model_scale_has_exact_shape_and_the_models_unit(budget, depths):
     p, g = depths
-    out = budget.VARIANTS["model-scale"](p, g)
+    out = _variant(budget, "model-scale", p, g)
     known = g > 0
     ratio = out[known] / g[known]
     np.testing.assert_allclose(ratio, ratio[0], rtol=1e-5)  # g's shape
@@ -51,7 +61,7 @@ def test_model_scale_has_exact_shape_and_the_models_unit(budget, depths):
 
 def test_within_5_percent_keeps_exactly_the_close_pixels(budget, depths):
     p, g = depths
-    out = budget.VARIANTS["model-within-5%"](p, g)
+    out = _variant(budget, "model-within-5%", p, g)
     s = np.median(g[g > 0] / p[g > 0])
     close = (g > 0) & (np.abs(s * p - g) <= 0.05 * g)
     assert 0.1 < close.mean() < 0.9  # the fixture leaves both kinds
@@ -70,5 +80,5 @@ def test_oracle_source_combines_the_models_prediction_with_the_frames_depth(budg
     source = budget.OracleDepthSource(FixedModel(), "model-shape")
     out = source.predict(frame)
     assert source.needs_gt_depth and not out.metric
-    np.testing.assert_allclose(out.depth, budget.VARIANTS["model-shape"](p, g), rtol=1e-6)
+    np.testing.assert_allclose(out.depth, _variant(budget, "model-shape", p, g), rtol=1e-6)
     assert source.scales == [pytest.approx(float(np.median(g[g > 0] / p[g > 0])), rel=1e-5)]

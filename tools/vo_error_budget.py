@@ -41,27 +41,27 @@ from vo.depth import DEFAULT_MODEL_PATH  # noqa: E402
 from vo.depth.base import DepthMap  # noqa: E402
 from vo.depth.onnx_model import OnnxDepthSource  # noqa: E402
 
-Combine = Callable[[np.ndarray, np.ndarray], np.ndarray]
+Combine = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
 
 
-def _frame_scale(p: np.ndarray, g: np.ndarray) -> float:
+def frame_scale(p: np.ndarray, g: np.ndarray) -> float:
+    """``s = median(g / p)`` over the pixels where both are known: the frame's own scale."""
     both = (p > 0) & (g > 0)
     return float(np.median(g[both] / p[both]))
 
 
-def _within(p: np.ndarray, g: np.ndarray, tolerance: float) -> np.ndarray:
-    sp = _frame_scale(p, g) * p
-    ok = (g > 0) & (np.abs(sp - g) <= tolerance * g)
-    return np.where(ok, sp, 0.0)
+def _within(p: np.ndarray, g: np.ndarray, s: float, tolerance: float) -> np.ndarray:
+    ok = (g > 0) & (np.abs(s * p - g) <= tolerance * g)
+    return np.where(ok, s * p, 0.0)
 
 
-#: variant name -> depth from (prediction, rendered depth)
+#: variant name -> depth from (prediction p, rendered depth g, the frame's scale s)
 VARIANTS: dict[str, Combine] = {
-    "gt": lambda p, g: g,
-    "model": lambda p, g: p,
-    "model-shape": lambda p, g: _frame_scale(p, g) * p,
-    "model-scale": lambda p, g: g / _frame_scale(p, g),
-    "model-within-5%": lambda p, g: _within(p, g, 0.05),
+    "gt": lambda p, g, s: g,
+    "model": lambda p, g, s: p,
+    "model-shape": lambda p, g, s: s * p,
+    "model-scale": lambda p, g, s: g / s,
+    "model-within-5%": lambda p, g, s: _within(p, g, s, 0.05),
 }
 
 
@@ -75,14 +75,14 @@ class OracleDepthSource:
         self.model = model
         self.name = variant
         self.combine = VARIANTS[variant]
-
-        self.scales: list[float] = []
+        self.scales: list[float] = []  # s of every frame so far
 
     def predict(self, frame: Frame) -> DepthMap:
         p = self.model.predict(frame).depth
         g = np.asarray(frame.depth, np.float32)
-        self.scales.append(_frame_scale(p, g))
-        return DepthMap.from_depth(self.combine(p, g), metric=False)
+        s = frame_scale(p, g)
+        self.scales.append(s)
+        return DepthMap.from_depth(self.combine(p, g, s), metric=False)
 
 
 def run_world(root: Path, seq: str, model: OnnxDepthSource, frames: int) -> dict[str, dict[str, float]]:

@@ -7,7 +7,7 @@ import pytest
 from dvo_scene import K_416, PlaneWorld, ate_rmse, forward_trajectory
 
 from vo.geometry import se3_exp, se3_inverse
-from vo.graph import GraphConfig, PoseGraph
+from vo.graph import GraphConfig, PoseGraph, block_diagonal_information, condition_information
 from vo.tracking import Tracker, TrackingConfig
 
 
@@ -114,9 +114,123 @@ def test_bad_measurements_are_refused():
     with pytest.raises(ValueError, match="must be added"):
         graph.add_between(0, 1, np.eye(4), np.eye(6))
     graph.add_pose(1, np.eye(4))
-    with pytest.raises(ValueError, match="positive definite"):
+    with pytest.raises(ValueError, match="no positive rotation or translation"):
         graph.add_between(0, 1, np.eye(4), np.zeros((6, 6)))
+    with pytest.raises(ValueError, match="finite"):
+        graph.add_between(0, 1, np.eye(4), np.full((6, 6), np.nan))
     with pytest.raises(ValueError, match="already"):
         graph.add_pose(1, np.eye(4))
     with pytest.raises(ValueError, match="robust_kernel"):
         GraphConfig(robust_kernel="tukey")
+
+
+def test_condition_information_caps_the_unit_free_condition_number():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    good = A @ A.T + 6 * np.eye(6)
+    np.testing.assert_allclose(condition_information(good), good, rtol=1e-9)  # well conditioned: unchanged
+    # A measurement that saw no forward motion (translation z unobserved), in tiny depth units:
+    # the rank-5 matrix becomes positive definite, with the cap holding in the scaled units.
+    J = rng.normal(size=(500, 6))
+    J[:, 5] = 0.0
+    units = np.diag(np.repeat([1.0, 50.0], 3))
+    degenerate = units @ J.T @ J @ units
+    fixed = condition_information(degenerate, 1e-6)
+    assert np.linalg.eigvalsh(degenerate)[0] < 1e-9 * np.linalg.eigvalsh(degenerate)[-1]
+    d = np.sqrt(np.repeat([np.trace(degenerate[:3, :3]), np.trace(degenerate[3:, 3:])], 3) / 3)
+    eig = np.linalg.eigvalsh(fixed / np.outer(d, d))
+    assert eig[0] == pytest.approx(1e-6 * eig[-1], rel=1e-3)
+    # Observed directions kept (to the cap's size: 1e-6 of the largest entry).
+    np.testing.assert_allclose(fixed[:5, :5], degenerate[:5, :5], rtol=0, atol=1e-5 * np.abs(degenerate).max())
+    # The same measurement in other units gets the same conditioning (unit-free).
+    S = np.diag(np.repeat([1.0, 50.0], 3))
+    np.testing.assert_allclose(condition_information(S @ degenerate @ S), S @ fixed @ S, rtol=1e-6)
+    with pytest.raises(ValueError, match="no positive"):
+        condition_information(np.diag([1.0, 1, 1, 0, 0, 0]))
+
+
+def test_motion_edge_information_is_isotropic_per_block():
+    info = np.diag([1.0, 2.0, 3.0, 40.0, 50.0, 60.0])
+    info[0, 5] = info[5, 0] = 0.5
+    np.testing.assert_allclose(block_diagonal_information(info), np.diag([2.0, 2, 2, 50, 50, 50]))
+
+
+def _step(graph: PoseGraph, i: int, T: np.ndarray, info: np.ndarray) -> None:
+    graph.add_pose(i, T)
+    if i:
+        graph.add_between(i - 1, i, np.linalg.inv(_pose_at(i - 1)) @ _pose_at(i), info)
+    graph.update()
+
+
+def _pose_at(i: int) -> np.ndarray:
+    return se3_exp([0.0, 0.01 * i, 0.0, 0.0, 0.0, 1.0 * i])
+
+
+def test_marginalised_nodes_keep_their_estimate():
+    graph = PoseGraph(GraphConfig(window=3))
+    for i in range(10):
+        _step(graph, i, _pose_at(i), np.eye(6) * 1e4)
+    # Node 0 has left the smoother (gtsam raises IndexError for it): its estimate when added.
+    np.testing.assert_allclose(graph.estimate(0), _pose_at(0), atol=1e-6)
+    np.testing.assert_allclose(graph.estimate(9), _pose_at(9), atol=1e-6)
+    # A measurement on a node outside the window goes to the batch solve only.
+    graph.add_between(0, 9, np.linalg.inv(_pose_at(0)) @ _pose_at(9), np.eye(6))
+    assert graph.stats.skipped_factors == 1
+    graph.optimize()
+    assert graph.stats.fallbacks == 0 and not graph.stats.batch_failed
+
+
+def test_kept_nodes_stay_in_the_window():
+    graph = PoseGraph(GraphConfig(window=3))
+    for i in range(10):
+        graph.keep(0)
+        _step(graph, i, _pose_at(i), np.eye(6) * 1e4)
+    graph.add_between(0, 9, np.linalg.inv(_pose_at(0)) @ _pose_at(9), np.eye(6))
+    assert graph.stats.skipped_factors == 0
+
+
+def test_a_failed_smoother_step_is_recovered_and_counted(monkeypatch: pytest.MonkeyPatch):
+    graph = PoseGraph(GraphConfig(window=5))
+    for i in range(8):
+        _step(graph, i, _pose_at(i), np.eye(6) * 1e4)
+    broken = graph._smoother
+
+    class Failing:
+        def __getattr__(self, name):
+            return getattr(broken, name)
+
+        def update(self, *args):
+            raise RuntimeError("Indeterminant linear system detected while working near variable 8")
+
+    graph._smoother = Failing()
+    noisy = _pose_at(8) @ se3_exp([0.0, 0.0, 0.0, 0.0, 0.0, 0.3])
+    _step(graph, 8, noisy, np.eye(6) * 1e4)  # the initial guess is 0.3 off; the measurement is right
+    for i in range(9, 14):
+        _step(graph, i, _pose_at(i), np.eye(6) * 1e4)
+    assert graph.stats.fallbacks == 1 and graph.stats.fallback_steps == [8]
+    assert "Indeterminant" in graph.stats.errors[0]
+    # The re-seeded smoother used the window's factors: node 8 is where its measurement puts it.
+    np.testing.assert_allclose(graph.estimate(13)[:3, 3], _pose_at(13)[:3, 3], atol=1e-4)
+    final = graph.optimize()
+    np.testing.assert_allclose(final[8][:3, 3], _pose_at(8)[:3, 3], atol=1e-4)
+    assert graph.stats.to_dict()["fallbacks"] == 1
+
+
+def test_a_failed_batch_solve_keeps_the_online_estimates(monkeypatch: pytest.MonkeyPatch):
+    import gtsam
+
+    graph = PoseGraph(GraphConfig())
+    for i in range(5):
+        _step(graph, i, _pose_at(i), np.eye(6) * 1e4)
+
+    class Failing:
+        def __init__(self, *args):
+            pass
+
+        def optimize(self):
+            raise RuntimeError("Indeterminant linear system")
+
+    monkeypatch.setattr(gtsam, "LevenbergMarquardtOptimizer", Failing)
+    final = graph.optimize()
+    assert graph.stats.batch_failed and sorted(final) == list(range(5))
+    np.testing.assert_allclose(final[4], _pose_at(4), atol=1e-6)

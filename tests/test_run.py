@@ -136,7 +136,10 @@ def test_ctrl_c_writes_what_was_tracked(synth_root: Path, tmp_path: Path, monkey
             return len(self.source)
 
         def __iter__(self):
-            for frame in self.source:
+            return iter(self.stream())
+
+        def stream(self):
+            for frame in self.source.stream():
                 if frame.index == 12:
                     os.kill(os.getpid(), signal.SIGINT)
                 yield frame
@@ -144,7 +147,7 @@ def test_ctrl_c_writes_what_was_tracked(synth_root: Path, tmp_path: Path, monkey
     monkeypatch.setattr(vo.pipeline, "open_frame_source", lambda *a: (Interrupting(opened(*a)[0]), "00"))
     out = tmp_path / "out"
     assert _vo_run("--dataset", "synthetic", "--root", str(synth_root), "--seq", "00", "--synthetic-frames",
-                   str(SYNTH_FRAMES), "--out", str(out)) == 0
+                   str(SYNTH_FRAMES), "--out", str(out)) == 130  # like any program stopped by Ctrl-C
     info = json.loads((out / "run.json").read_text())
     assert info["interrupted"] is True and info["num_frames"] == 13
     assert len(read_kitti(out / "00.txt")) == 13 and (out / "eval.json").is_file()

@@ -2,8 +2,13 @@
 
 Frames are streamed (one in memory at a time); what is kept per frame is one row of a
 :class:`FrameLog` (a pose, its ground truth and a few numbers in growing numpy arrays), and the
-keyframe map is capped, so memory does not grow with the sequence length beyond those. Ctrl-C stops cleanly between frames: the frames tracked so far are optimised and
-returned with ``interrupted=True`` (a second Ctrl-C aborts at once).
+keyframe map is capped, so memory does not grow with the sequence length beyond those.
+
+A run never loses its work. Ctrl-C stops cleanly between frames (a second one at once): the
+frames tracked so far are optimised and returned with ``interrupted=True``. An exception in any
+stage stops the run the same way, with :attr:`RunResult.failure` naming the stage, the frame and
+the error. A frame the source cannot read is skipped (it gets the motion model's pose and is
+flagged as dropped); more than ``max_dropped_frames`` of them in a row stop the run.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import shutil
 import signal
 import threading
 import time
+import traceback
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,11 +30,11 @@ import numpy as np
 from tqdm import tqdm
 
 from vo.config import config_to_dict, environment, git_revision
-from vo.data.frame import Frame, resize_frame
+from vo.data.frame import Frame, UnreadableFrame, resize_frame
 from vo.data.images import to_gray
 from vo.data.kitti import KittiOdometrySequence
 from vo.data.video import VideoSequence
-from vo.depth import make_depth_source
+from vo.depth import depth_requirements, make_depth_source
 from vo.depth.base import DepthSource
 from vo.errors import ConfigError, DataError
 from vo.eval import TrajectoryEvaluation, evaluate_trajectory
@@ -56,6 +62,10 @@ class FrameSource(Protocol):
 
     def __iter__(self) -> Iterator[Frame]: ...
 
+    def stream(self) -> Iterator[Frame | UnreadableFrame]:
+        """Frames in order, an unreadable one as an :class:`UnreadableFrame` instead of an error."""
+        ...
+
 
 class FrameObserver(Protocol):
     """Receives every tracked frame (the Rerun viewer implements it)."""
@@ -77,6 +87,7 @@ class StageTimer:
     def __init__(self) -> None:
         self.seconds: dict[str, float] = dict.fromkeys(STAGES, 0.0)
         self._nested: list[float] = []
+        self.failed_stage: str | None = None  # the innermost stage an exception left
 
     @contextlib.contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
@@ -84,6 +95,9 @@ class StageTimer:
         self._nested.append(0.0)
         try:
             yield
+        except Exception:
+            self.failed_stage = self.failed_stage or stage
+            raise
         finally:
             elapsed = time.perf_counter() - start
             inner = self._nested.pop()
@@ -116,7 +130,7 @@ class _TimedGraph:
 
 _FRAME_DTYPE = np.dtype([
     ("index", np.int64), ("timestamp", np.float64), ("keyframe", np.bool_), ("dvo_ok", np.bool_),
-    ("scale", np.float64), ("in_view", np.float64), ("photometric_error", np.float64),
+    ("scale", np.float64), ("in_view", np.float64), ("photometric_error", np.float64), ("dropped", np.bool_),
 ])
 
 
@@ -125,7 +139,7 @@ class FrameLog:
 
     Columns (``log.column(name)``, each (N,)): ``index`` int64, ``timestamp`` float64 seconds,
     ``keyframe`` and ``dvo_ok`` bool, ``scale`` float64 (NaN for non-keyframes), ``in_view`` and
-    ``photometric_error`` float64 (see :class:`vo.tracking.TrackedFrame`). ``raw`` holds the
+    ``photometric_error`` float64, ``dropped`` bool (see :class:`vo.tracking.TrackedFrame`). ``raw`` holds the
     tracked (unsmoothed) ``T_world_cam`` per frame, ``gt`` the ground truth (None once a frame
     without it was appended); ``num_keyframes`` counts the keyframes.
     """
@@ -147,6 +161,7 @@ class FrameLog:
         self._rows[self._n] = (
             tracked.index, tracked.timestamp, tracked.is_keyframe, tracked.dvo_ok,
             np.nan if tracked.scale is None else tracked.scale, tracked.in_view_fraction, tracked.photometric_error,
+            tracked.dropped,
         )
         self._n += 1
         self.num_keyframes += bool(tracked.is_keyframe)
@@ -167,9 +182,35 @@ class FrameLog:
         return [
             {"index": int(r["index"]), "timestamp": float(r["timestamp"]), "keyframe": bool(r["keyframe"]),
              "dvo_ok": bool(r["dvo_ok"]), "scale": None if np.isnan(r["scale"]) else float(r["scale"]),
-             "in_view": float(r["in_view"]), "photometric_error": float(r["photometric_error"])}
+             "in_view": float(r["in_view"]), "photometric_error": float(r["photometric_error"]),
+             "dropped": bool(r["dropped"])}
             for r in rows
         ]
+
+
+@dataclass(frozen=True)
+class RunFailure:
+    """Why a run stopped before the end of its source (what was tracked is still returned).
+
+    Attributes:
+        stage: the stage that raised (``read``, ``depth``, ``tracking``, ``graph``, ``viz``, ...).
+        frame: index of the frame being processed, or None.
+        error: ``"ExceptionType: message"``, one line.
+        traceback: the full traceback, for run.json (not printed).
+    """
+
+    stage: str
+    frame: int | None
+    error: str
+    traceback: str = ""
+
+    def message(self) -> str:
+        """One line for the user."""
+        where = f" at frame {self.frame}" if self.frame is not None else ""
+        return f"the {self.stage} stage failed{where}: {self.error}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"stage": self.stage, "frame": self.frame, "error": self.error, "traceback": self.traceback}
 
 
 @dataclass(frozen=True)
@@ -191,6 +232,10 @@ class RunResult:
         map: the keyframe map, or None when disabled: the last ``tracking.map_keyframes``
             keyframes placed with the final poses, older ones with the graph's online estimate
             when they left the tracker's store (voxel-downsampled and capped either way).
+        failure: why the run stopped early (an exception in a stage, too many unreadable
+            frames), or None.
+        dropped_frames: indices of the frames that could not be read (skipped).
+        graph_stats: the pose graph's fallbacks (:class:`vo.graph.GraphStats`), or None without a graph.
     """
 
     frames: FrameLog
@@ -204,6 +249,9 @@ class RunResult:
     K: np.ndarray
     depth_metric: bool | None
     map: KeyframeMap | None
+    failure: RunFailure | None = None
+    dropped_frames: tuple[int, ...] = ()
+    graph_stats: dict[str, Any] | None = None
 
 
 class _StopFlag:
@@ -248,82 +296,170 @@ def run_pipeline(
 
     Frames are resized to ``config.working_size(source.native_size)`` (intrinsics follow); the
     depth source sees the working-size frame, or the native one with ``depth.native_resolution``.
+    A failure mid-run ends the loop and is returned in :attr:`RunResult.failure` with everything
+    tracked until then (see the module docstring).
+
+    Raises:
+        DataError: the source gave no frame that could be tracked.
     """
     timer = StageTimer()
     size = config.working_size(source.native_size)
     limit = config.max_frames or None
     total = len(source) if limit is None else min(limit, len(source)) if len(source) else limit
-    kmap: KeyframeMap | None = None
-    final_map: KeyframeMap | None = None
-    tracker: Tracker | None = None
-    K_work: np.ndarray | None = None
-    frames = FrameLog()
-    depth_metric: bool | None = None
-    interrupted = False
-    frames_iter = iter(source)
+    loop = _Loop(source, depth_source, config, timer, observer, size)
     bar = tqdm(total=total or None, unit="frame", disable=not progress, dynamic_ncols=True)
     start = time.perf_counter()
+    frames_iter = source.stream()
     with _StopFlag().installed() as flag, bar:
-        while limit is None or len(frames) < limit:
-            if flag.stop:
-                interrupted = True
-                break
-            with timer("read"):
-                frame = next(frames_iter, None)
-                if frame is None:
+        try:
+            while limit is None or len(loop.frames) + loop.skipped_before_start < limit:
+                if flag.stop:
+                    loop.interrupted = True
                     break
-                work = resize_frame(frame, size)
-                gray = to_gray(work.image)
-            with timer("depth"):
-                depth = depth_source.predict(frame if config.depth.native_resolution else work).resized(size)
-            if tracker is None:
-                K_work = work.K
-                graph = PoseGraph(config.graph) if config.graph.enabled else None
-                depth_metric = depth.metric
-                voxel = _map_voxel_size(config, depth.depth)
-                if config.map.enabled:
-                    final_map = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
-                tracker = Tracker(K_work, config.tracking, None if graph is None else _TimedGraph(graph, timer),
-                                  point_map=final_map)
-                if config.map.enabled and observer is not None:
-                    kmap = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
-                if observer is not None and source.gt is not None:
-                    _log_gt(observer, source.gt, limit)
-            with timer("tracking"):
-                tracked = tracker.track(work.index, work.timestamp, gray, depth.depth,
-                                        colour=work.image if work.image.ndim == 3 else None)
-            frames.append(tracked, frame.T_world_cam_gt)
-            fps = len(frames) / max(time.perf_counter() - start, 1e-9)
-            if observer is not None and kmap is not None and tracked.is_keyframe:
-                with timer("viz"):
-                    kmap.add(*tracker.keyframe_points(last=1))
-            if observer is not None:
-                with timer("viz"):
-                    observer.log_frame(tracked, work.image, depth.depth, fps)
-                    if kmap is not None and observer.wants_map(tracked.is_keyframe):
-                        observer.log_map(*kmap.points())
-            bar.update(1)
-            if len(frames) % 10 == 0:
-                bar.set_postfix(fps=f"{fps:.1f}", kf=frames.num_keyframes)
+                with timer("read"):
+                    frame = next(frames_iter, None)
+                if frame is None or not loop.step(frame, start):
+                    break
+                bar.update(1)
+                if len(loop.frames) % 10 == 0:
+                    bar.set_postfix(fps=f"{loop.fps(start):.1f}", kf=loop.frames.num_keyframes)
+        except KeyboardInterrupt:
+            loop.interrupted = True
+            log.warning("Ctrl-C again: stopping now, writing what was tracked")
+        except Exception as exc:  # any stage: the run stops, and what was tracked is kept
+            loop.fail(timer.failed_stage or "pipeline", exc)
     loop_s = time.perf_counter() - start
-    if tracker is None:
-        raise DataError("the source yielded no frames")
-    with timer("graph_final"):
-        final = tracker.finish()
-    if final_map is not None:
-        final_map.add(*tracker.keyframe_points(final))
-    est = _trajectory(np.stack([final[int(i)] for i in frames.raw.indices]), frames)
-    raw = _trajectory(frames.raw.poses, frames)
-    gt = None if frames.gt is None else _trajectory(frames.gt.poses, frames)
-    if observer is not None:
-        with timer("viz"):
-            observer.log_final(est.positions_xyz)
-    timings = dict(timer.seconds)
-    timings["total"] = time.perf_counter() - start
-    return RunResult(
-        frames=frames, est=est, raw=raw, gt=gt, timings_s=timings, fps=len(frames) / max(loop_s, 1e-9),
-        interrupted=interrupted, working_size=size, K=K_work, depth_metric=depth_metric, map=final_map,
-    )
+    return loop.finish(start, loop_s)
+
+
+class _Loop:
+    """The per-frame state of :func:`run_pipeline` (one object so that a failure anywhere can
+    still hand over everything tracked so far)."""
+
+    def __init__(self, source: FrameSource, depth_source: DepthSource, config: RunConfig, timer: StageTimer,
+                 observer: FrameObserver | None, size: tuple[int, int]) -> None:
+        self.source, self.depth_source, self.config, self.timer = source, depth_source, config, timer
+        self.observer, self.size = observer, size
+        self.frames = FrameLog()
+        self.tracker: Tracker | None = None
+        self.graph: PoseGraph | None = None
+        self.kmap: KeyframeMap | None = None
+        self.final_map: KeyframeMap | None = None
+        self.K_work: np.ndarray | None = None
+        self.depth_metric: bool | None = None
+        self.interrupted = False
+        self.failure: RunFailure | None = None
+        self.dropped: list[int] = []
+        self.dropped_in_row = 0
+        self.skipped_before_start = 0
+        self.current: int | None = None
+
+    def fps(self, start: float) -> float:
+        return len(self.frames) / max(time.perf_counter() - start, 1e-9)
+
+    def fail(self, stage: str, exc: BaseException) -> None:
+        error = f"{type(exc).__name__}: {exc}".strip().splitlines()[0]
+        self.failure = RunFailure(stage=stage, frame=self.current, error=error,
+                                  traceback="".join(traceback.format_exception(exc)))
+        log.error("%s; writing what was tracked", self.failure.message())
+
+    def step(self, frame: Frame | UnreadableFrame, start: float) -> bool:
+        """Process one frame; False stops the run (too many unreadable frames in a row)."""
+        self.current = frame.index
+        if isinstance(frame, UnreadableFrame):
+            return self._drop(frame)
+        self.dropped_in_row = 0
+        timer = self.timer
+        with timer("read"):
+            work = resize_frame(frame, self.size)
+            gray = to_gray(work.image)
+        with timer("depth"):
+            depth = self.depth_source.predict(frame if self.config.depth.native_resolution else work).resized(self.size)
+        tracker = self.tracker or self._start(work, depth.depth, depth.metric)
+        with timer("tracking"):
+            tracked = tracker.track(work.index, work.timestamp, gray, depth.depth,
+                                    colour=work.image if work.image.ndim == 3 else None)
+        self.frames.append(tracked, frame.T_world_cam_gt)
+        observer = self.observer
+        if observer is not None:
+            with timer("viz"):
+                if self.kmap is not None and tracked.is_keyframe:
+                    self.kmap.add(*tracker.keyframe_points(last=1))
+                observer.log_frame(tracked, work.image, depth.depth, self.fps(start))
+                if self.kmap is not None and observer.wants_map(tracked.is_keyframe):
+                    observer.log_map(*self.kmap.points())
+        return True
+
+    def _drop(self, frame: UnreadableFrame) -> bool:
+        self.dropped_in_row += 1
+        if self.dropped_in_row > self.config.max_dropped_frames:
+            self.failure = RunFailure(stage="read", frame=frame.index, error=(
+                f"DataError: {self.dropped_in_row} unreadable frames in a row (max_dropped_frames="
+                f"{self.config.max_dropped_frames}); the last: {frame.error}"))
+            log.error("%s; writing what was tracked", self.failure.message())
+            return False
+        log.warning("%s: frame %d skipped (dropped)", frame.error, frame.index)
+        self.dropped.append(frame.index)
+        if self.tracker is None:
+            self.skipped_before_start += 1
+            return True
+        with self.timer("tracking"):
+            tracked = self.tracker.skip(frame.index, frame.timestamp)
+        self.frames.append(tracked, frame.T_world_cam_gt)
+        return True
+
+    def _start(self, work: Frame, depth: np.ndarray, metric: bool) -> Tracker:
+        config = self.config
+        self.K_work = work.K
+        self.graph = PoseGraph(config.graph) if config.graph.enabled else None
+        self.depth_metric = metric
+        voxel = _map_voxel_size(config, depth)
+        if config.map.enabled:
+            self.final_map = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
+        self.tracker = Tracker(work.K, config.tracking,
+                               None if self.graph is None else _TimedGraph(self.graph, self.timer),
+                               point_map=self.final_map)
+        if config.map.enabled and self.observer is not None:
+            self.kmap = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
+        if self.observer is not None and self.source.gt is not None:
+            _log_gt(self.observer, self.source.gt, config.max_frames or None)
+        return self.tracker
+
+    def finish(self, start: float, loop_s: float) -> RunResult:
+        """The final trajectory of what was tracked (batch solve; raw poses if even that fails)."""
+        tracker, frames, timer = self.tracker, self.frames, self.timer
+        if tracker is None or not len(frames):
+            reason = f": {self.failure.message()}" if self.failure is not None else ""
+            raise DataError(f"the source yielded no frame that could be tracked{reason}")
+        with timer("graph_final"):
+            try:
+                final = tracker.finish()
+            except Exception as exc:  # keep the raw poses rather than lose the run
+                final = tracker.poses
+                if self.failure is None:
+                    self.fail("graph_final", exc)
+        if self.final_map is not None:
+            try:
+                self.final_map.add(*tracker.keyframe_points(final))
+            except Exception as exc:  # the map is a by-product: the trajectory is still written
+                self.final_map = None
+                if self.failure is None:
+                    self.fail("output", exc)
+        raw_poses = frames.raw.poses
+        est = _trajectory(np.stack([final.get(int(i), raw_poses[n]) for n, i in enumerate(frames.raw.indices)]), frames)
+        raw = _trajectory(raw_poses, frames)
+        gt = None if frames.gt is None else _trajectory(frames.gt.poses, frames)
+        if self.observer is not None:
+            with timer("viz"):
+                self.observer.log_final(est.positions_xyz)
+        timings = dict(timer.seconds)
+        timings["total"] = time.perf_counter() - start
+        return RunResult(
+            frames=frames, est=est, raw=raw, gt=gt, timings_s=timings, fps=len(frames) / max(loop_s, 1e-9),
+            interrupted=self.interrupted, working_size=self.size, K=self.K_work, depth_metric=self.depth_metric,
+            map=self.final_map, failure=self.failure, dropped_frames=tuple(self.dropped),
+            graph_stats=None if self.graph is None else self.graph.stats.to_dict(),
+        )
 
 
 def _map_voxel_size(config: RunConfig, first_depth: np.ndarray) -> float:
@@ -390,19 +526,22 @@ def resolve_depth_spec(dataset: str, spec: str) -> str:
     return "gt" if dataset == "synthetic" else "model"
 
 
-def open_frame_source(request: RunRequest, depth_source: DepthSource, config: RunConfig) -> tuple[FrameSource, str]:
+def open_frame_source(request: RunRequest, depth_spec: str, config: RunConfig) -> tuple[FrameSource, str]:
     """The frame source of ``request`` and the run's name (``NN`` or the video's stem).
 
+    ``depth_spec`` (a resolved ``depth.source``) says whether ground-truth depth or the stereo
+    partner must be read; nothing is loaded for it, so bad input fails here before a model is.
     Synthetic sequences are rendered on first use into the cache (``request.synthetic_frames``
     frames at the configured working size) and read back like KITTI.
     """
     if request.dataset not in DATASETS:
         raise ConfigError(f"unknown dataset {request.dataset!r}: use {', '.join(DATASETS)}")
+    needs_gt_depth, needs_stereo = depth_requirements(depth_spec)
     if request.dataset == "video":
         if request.video is None or request.calib is None:
             raise ConfigError("--video needs --calib FILE (one line 'fx fy cx cy')")
-        if depth_source.needs_gt_depth or depth_source.needs_stereo:
-            raise ConfigError(f"--depth {depth_source.name} needs ground truth or a stereo pair; a video has "
+        if needs_gt_depth or needs_stereo:
+            raise ConfigError(f"--depth {depth_spec} needs ground truth or a stereo pair; a video has "
                               "neither (use --depth model or --depth PATH.onnx)")
         source = VideoSequence(request.video, request.calib)
         return source, request.video.stem
@@ -419,21 +558,23 @@ def open_frame_source(request: RunRequest, depth_source: DepthSource, config: Ru
     elif root is None:
         raise ConfigError("no KITTI root: pass --root DIR or set $KITTI_ROOT (the folder holding sequences/ and poses/)")
     source = KittiOdometrySequence(root, request.seq, camera=request.camera,
-                                   with_right=depth_source.needs_stereo, with_depth=depth_source.needs_gt_depth)
+                                   with_right=needs_stereo, with_depth=needs_gt_depth)
     return source, source.seq
 
 
 def run_to_folder(request: RunRequest, config: RunConfig) -> RunSummary:
-    """Open everything (any bad input fails here, before ``out`` is touched), run, evaluate, write.
+    """Open everything (any bad input fails here, before a model is loaded and before ``out`` is
+    touched), run, evaluate, write.
 
-    The files are staged in a hidden sibling of ``out`` and moved in at the end (a Ctrl-C run
-    included); an error on the way leaves ``out`` as it was.
+    The files are staged in a hidden sibling of ``out`` and moved in at the end. A run stopped
+    by Ctrl-C or by a failure mid-run is written the same way (``run.json`` says which); only
+    an error before the first frame, or one while writing, leaves ``out`` as it was.
     """
     spec = resolve_depth_spec(request.dataset, config.depth.source)
     if config.threads:
         cv2.setNumThreads(config.threads)
+    source, name = open_frame_source(request, spec, config)
     depth_source = make_depth_source(spec, threads=config.threads, stereo=config.depth.stereo)
-    source, name = open_frame_source(request, depth_source, config)
     with StagedOutputDir(request.out) as staged:
         viewer = None
         rrd_name = f"{name}.rrd"
@@ -450,22 +591,36 @@ def run_to_folder(request: RunRequest, config: RunConfig) -> RunSummary:
             if viewer is not None:
                 viewer.close()
         output_start = time.perf_counter()
-        evaluation = None
-        if result.gt is not None and len(result.frames) >= 3:
-            evaluation = evaluate_trajectory(result.gt, result.est)
-        write_trajectories(staged.path, name, result.est, result.raw, result.gt)
-        if result.map is not None and len(result.map):
-            write_map_ply(staged.file("map.ply"), result.map.point_cloud())
-        if evaluation is not None:
-            write_json(staged.file("eval.json"), evaluation.to_dict())
-        timings = dict(result.timings_s)
-        timings["output"] = time.perf_counter() - output_start
-        info = _run_info(request, name, spec, config, result, timings, evaluation)
-        write_json(staged.file("run.json"), info)
-        out = staged.commit()
+        evaluation, evaluation_error = _evaluate(result)
+        try:
+            write_trajectories(staged.path, name, result.est, result.raw, result.gt)
+            if result.map is not None and len(result.map):
+                write_map_ply(staged.file("map.ply"), result.map.point_cloud())
+            if evaluation is not None:
+                write_json(staged.file("eval.json"), evaluation.to_dict())
+            timings = dict(result.timings_s)
+            timings["output"] = time.perf_counter() - output_start
+            info = _run_info(request, name, spec, config, result, timings, evaluation, evaluation_error)
+            write_json(staged.file("run.json"), info)
+            out = staged.commit()
+        except OSError as exc:
+            raise DataError(f"{request.out}: could not write the run's files ({exc.strerror or exc}); "
+                            f"{request.out} is as it was") from exc
     if config.rerun.mode == "save":
         _place_rrd(out / rrd_name, request.rerun_file or (Path(config.rerun.path) if config.rerun.path else None))
     return RunSummary(out=out, name=name, result=result, evaluation=evaluation, run_info=info)
+
+
+def _evaluate(result: RunResult) -> tuple[TrajectoryEvaluation | None, str | None]:
+    """The evaluation against ground truth (None without it), or the error that prevented it
+    (a degenerate trajectory, e.g. one that never moved, cannot be aligned); never raises."""
+    if result.gt is None or len(result.frames) < 3:
+        return None, None
+    try:
+        return evaluate_trajectory(result.gt, result.est), None
+    except Exception as exc:  # the trajectory is still written
+        log.warning("evaluation failed: %s: %s", type(exc).__name__, exc)
+        return None, f"{type(exc).__name__}: {exc}"
 
 
 def _place_rrd(written: Path, target: Path | None) -> None:
@@ -476,8 +631,10 @@ def _place_rrd(written: Path, target: Path | None) -> None:
 
 
 def _run_info(request: RunRequest, name: str, spec: str, config: RunConfig, result: RunResult,
-              timings: dict[str, float], evaluation: TrajectoryEvaluation | None) -> dict[str, Any]:
+              timings: dict[str, float], evaluation: TrajectoryEvaluation | None,
+              evaluation_error: str | None) -> dict[str, Any]:
     """The ``run.json`` document (contract "Run outputs")."""
+    dvo_ok = result.frames.column("dvo_ok")
     return {
         "sequence": name,
         "dataset": request.dataset,
@@ -494,6 +651,11 @@ def _run_info(request: RunRequest, name: str, spec: str, config: RunConfig, resu
         "num_frames": len(result.frames),
         "num_keyframes": result.frames.num_keyframes,
         "frames": result.frames.records(),
+        "num_failed_frames": int((~dvo_ok).sum()),
+        "dropped_frames": list(result.dropped_frames),
         "interrupted": result.interrupted,
+        "failure": None if result.failure is None else result.failure.to_dict(),
+        "graph": result.graph_stats,
         "evaluation": None if evaluation is None else evaluation.to_dict(),
+        "evaluation_error": evaluation_error,
     }

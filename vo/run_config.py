@@ -99,6 +99,8 @@ class RunConfig:
         size_multiple: the working height is a multiple of this (keeps the DVO pyramid exact).
         threads: CPU threads for OpenCV and onnxruntime; 0 lets each library choose.
         max_frames: process at most this many frames; 0 means all.
+        max_dropped_frames: unreadable frames in a row after which the run stops (what was
+            tracked is written); fewer are skipped with a warning and flagged as dropped.
         depth: the depth source.
         tracking: keyframes, motion model, scale (``vo.tracking.TrackingConfig``).
         graph: pose-graph smoothing (``vo.graph.GraphConfig``).
@@ -112,6 +114,7 @@ class RunConfig:
     size_multiple: int = 16
     threads: int = 0
     max_frames: int = 0
+    max_dropped_frames: int = 10
     depth: DepthConfig = field(default_factory=DepthConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
@@ -131,3 +134,5 @@ class RunConfig:
             raise ConfigError(f"working size {self.width}x{self.height} too small (at least 32x16)")
         if self.threads < 0 or self.max_frames < 0:
             raise ConfigError("threads and max_frames must be >= 0")
+        if self.max_dropped_frames < 1:
+            raise ConfigError(f"max_dropped_frames must be at least 1, got {self.max_dropped_frames}")

@@ -25,7 +25,7 @@ import numpy as np
 from vo.dvo import DvoConfig, DvoReference, DvoResult
 from vo.errors import ConfigError
 from vo.geometry import orthonormalize, rotation_angle_deg, se3_inverse, strided_intrinsics, unproject
-from vo.graph import PoseGraph
+from vo.graph import PoseGraph, block_diagonal_information
 from vo.keyframe_map import KeyframeMap
 from vo.pose_buffer import PoseBuffer
 from vo.scale import align_depth_scale, ground_plane_height
@@ -123,6 +123,7 @@ class TrackedFrame:
         scale: for keyframes, the factor applied to the frame's input depth (trajectory units
             per input unit; metres per unit with ``camera_height``); None for other frames.
         in_view_fraction, photometric_error: of the DVO solve against the keyframe.
+        dropped: the frame could not be read; its pose is the motion model's (``dvo_ok`` False).
     """
 
     index: int
@@ -134,6 +135,7 @@ class TrackedFrame:
     scale: float | None
     in_view_fraction: float
     photometric_error: float
+    dropped: bool = False
 
 
 @dataclass
@@ -209,6 +211,8 @@ class Tracker:
             self._failures += 1
             logger.info("frame %d: DVO failed against keyframe %d, using the motion model", index, kf.index)
         if self.graph is not None:
+            for held in self._keyframes:
+                self.graph.keep(held.index)
             self.graph.update()
         new_kf = (ok and self._needs_keyframe(kf, result)) or self._failures >= self.config.lost_after
         scale = None
@@ -220,6 +224,28 @@ class Tracker:
             index=index, timestamp=float(timestamp), T_world_cam=T_world_cur, is_keyframe=new_kf,
             keyframe_index=kf.index, dvo_ok=ok, scale=scale,
             in_view_fraction=result.in_view_fraction, photometric_error=result.photometric_error,
+        )
+
+    def skip(self, index: int, timestamp: float) -> TrackedFrame:
+        """A frame that could not be read: it gets the motion model's pose (linked to the
+        previous frame by a weak motion edge) so that the velocity model and the trajectory
+        keep one pose per frame. Does not count towards ``lost_after`` (there is no image to
+        restart from)."""
+        if not self._keyframes:
+            raise ValueError("the first frame cannot be skipped: there is no motion model yet")
+        kf = self._keyframes[-1]
+        T_world_cur = self._predict()
+        if self.graph is not None:
+            self.graph.add_pose(index, T_world_cur)
+            self._add_motion_edge(index, T_world_cur)
+            for held in self._keyframes:
+                self.graph.keep(held.index)
+            self.graph.update()
+        self._record(index, T_world_cur)
+        return TrackedFrame(
+            index=index, timestamp=float(timestamp), T_world_cam=T_world_cur, is_keyframe=False,
+            keyframe_index=kf.index, dvo_ok=False, scale=None, in_view_fraction=0.0,
+            photometric_error=float("nan"), dropped=True,
         )
 
     def finish(self) -> dict[int, np.ndarray]:
@@ -288,9 +314,14 @@ class Tracker:
             self.graph.add_between(index, kf.index, result.T_cur_ref, result.information)
             self._last_information = result.information
         else:
-            prev_index, T_prev = self._prev[-1]
-            info = self._last_information * self.config.motion_information
-            self.graph.add_between(prev_index, index, se3_inverse(T_prev) @ T_world_cur, info)
+            self._add_motion_edge(index, T_world_cur)
+
+    def _add_motion_edge(self, index: int, T_world_cur: np.ndarray) -> None:
+        """Link a frame DVO did not track to the previous one: the motion-model step, with a
+        weak information of the measurements' units and no preferred direction."""
+        prev_index, T_prev = self._prev[-1]
+        info = block_diagonal_information(self._last_information) * self.config.motion_information
+        self.graph.add_between(prev_index, index, se3_inverse(T_prev) @ T_world_cur, info)
 
     def _track_extra(self, index: int, gray: np.ndarray, T_world_cur: np.ndarray) -> None:
         if self.graph is None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 from vo.config import load_config
@@ -89,9 +90,15 @@ def main(argv: list[str] | None = None) -> int:
     summary = run_to_folder(request, config)
     result = summary.result
     stages = ", ".join(f"{k} {v:.1f}s" for k, v in summary.run_info["timings_s"].items())
-    state = " (interrupted: partial run)" if result.interrupted else ""
-    print(f"{len(result.frames)} frames at {result.fps:.1f} frames/s{state}; {stages}")
+    state = " (interrupted: partial run)" if result.interrupted else " (stopped by a failure: partial run)" \
+        if result.failure is not None else ""
+    failed = summary.run_info["num_failed_frames"]
+    print(f"{len(result.frames)} frames at {result.fps:.1f} frames/s{state}; {failed} not tracked by DVO, "
+          f"{len(result.dropped_frames)} dropped; {stages}")
     if summary.evaluation is not None:
         print(summary.evaluation.format_table())
     print(f"wrote {summary.out}")
-    return 0
+    if result.failure is not None:
+        print(f"error: {result.failure.message()} (what was tracked is in {summary.out})", file=sys.stderr)
+        return 1
+    return 130 if result.interrupted else 0

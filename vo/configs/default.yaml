@@ -9,6 +9,7 @@ keep_aspect: true  # derive the height from the width and the source's aspect ra
 size_multiple: 16  # the working height is a multiple of this (keeps the DVO pyramid exact).
 threads: 0  # CPU threads for OpenCV and onnxruntime; 0 lets each library choose.
 max_frames: 0  # process at most this many frames; 0 means all.
+max_dropped_frames: 10  # unreadable frames (a truncated or corrupt image) in a row after which the run stops and writes what it tracked; fewer are skipped with a warning, flagged as dropped and given the motion model's pose.
 depth:  # the depth source.
   source: auto  # ``auto`` (``gt`` on synthetic sequences, ``model`` elsewhere), ``model``, ``gt``, ``stereo`` or a path to an ``.onnx`` file; the ``--depth`` option sets it.
   native_resolution: false  # run the depth source on the source's full-size frame (then resize the depth to the working size) instead of on the working-size frame.
@@ -56,6 +57,7 @@ graph:  # pose-graph smoothing (``vo.graph.GraphConfig``).
   relinearize_threshold: 0.01  # iSAM2 relinearisation settings.
   relinearize_skip: 1  # iSAM2 relinearisation settings.
   batch_max_iterations: 100  # Levenberg-Marquardt iterations of the final :meth:`PoseGraph.optimize`.
+  min_eigen_ratio: 1e-06  # smallest eigenvalue of a measurement's information relative to its largest, after scaling rotation and translation to unit mean information each: caps each factor's condition number whatever the depth's unit, so a solve that saw only road or sky cannot make the online system singular.
 rerun:  # the Rerun view.
   mode: "off"  # ``off``, ``save`` (write an .rrd, headless) or ``live`` (spawn or connect to a viewer).
   path: ""  # the .rrd file for ``save``; empty means ``OUT/NN.rrd``.

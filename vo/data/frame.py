@@ -40,6 +40,22 @@ class Frame:
         return self.image.shape[1], self.image.shape[0]
 
 
+@dataclass(frozen=True)
+class UnreadableFrame:
+    """A frame a source could not read (truncated or corrupt file): the pipeline skips it.
+
+    Attributes:
+        index, timestamp: as the frame would have had.
+        error: one line naming the file and the problem.
+        T_world_cam_gt: its ground-truth pose, or None.
+    """
+
+    index: int
+    timestamp: float
+    error: str
+    T_world_cam_gt: np.ndarray | None = None
+
+
 def resize_frame(frame: Frame, size: tuple[int, int]) -> Frame:
     """The frame resized to ``size`` (width, height), with its intrinsics rescaled to match.
 

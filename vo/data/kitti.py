@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vo.data.frame import Frame, resize_frame
+from vo.data.frame import Frame, UnreadableFrame, resize_frame
 from vo.data.images import read_depth_png, read_image
 from vo.errors import DataError
 from vo.geometry import resize_intrinsics, se3_inverse
@@ -98,6 +98,8 @@ class _LazyFrames:
     K_full: np.ndarray
     native_size: tuple[int, int]
     size: tuple[int, int] | None
+    timestamps: np.ndarray
+    gt: Trajectory | None = None
 
     @property
     def K(self) -> np.ndarray:
@@ -118,6 +120,22 @@ class _LazyFrames:
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
             yield self[i]
+
+    def stream(self) -> Iterator[Frame | UnreadableFrame]:
+        """Every frame in order; one that cannot be read comes as an :class:`UnreadableFrame`
+        (so a run can skip it) instead of ending the iteration with an error."""
+        for i in range(len(self)):
+            try:
+                yield self[i]
+            except DataError as exc:
+                yield self._unreadable(i, str(exc))
+
+    def _unreadable(self, i: int, error: str) -> UnreadableFrame:
+        stem = self.image_paths[i].stem
+        return UnreadableFrame(
+            index=int(stem) if stem.isdigit() else i, timestamp=float(self.timestamps[i]), error=error,
+            T_world_cam_gt=None if self.gt is None else self.gt.T_world_cam[i],
+        )
 
     def _read_frame(self, i: int) -> Frame:
         raise NotImplementedError

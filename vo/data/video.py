@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vo.data.frame import Frame, resize_frame
+from vo.data.frame import Frame, UnreadableFrame, resize_frame
 from vo.data.images import read_image
 from vo.errors import DataError
 from vo.geometry import intrinsics_matrix, resize_intrinsics
@@ -119,9 +119,20 @@ class VideoSequence:
         return frame if self.size is None else resize_frame(frame, self.size)
 
     def __iter__(self) -> Iterator[Frame]:
+        for frame in self.stream():
+            if isinstance(frame, UnreadableFrame):
+                raise DataError(frame.error)
+            yield frame
+
+    def stream(self) -> Iterator[Frame | UnreadableFrame]:
+        """Every frame in order; an image of a folder that cannot be read comes as an
+        :class:`UnreadableFrame` (a video file ends at its first undecodable frame)."""
         if self.image_paths is not None:
             for i, p in enumerate(self.image_paths):
-                yield self._frame(i, i / self.frame_rate_hz, read_image(p))
+                try:
+                    yield self._frame(i, i / self.frame_rate_hz, read_image(p))
+                except DataError as exc:
+                    yield UnreadableFrame(index=i, timestamp=i / self.frame_rate_hz, error=str(exc))
             return
         capture = self._open()
         fps = capture.get(cv2.CAP_PROP_FPS) or self.frame_rate_hz

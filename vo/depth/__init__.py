@@ -16,6 +16,16 @@ DEFAULT_MODEL_PATH = Path(__file__).resolve().parents[1] / "models" / "depth.onn
 DEPTH_CHOICES = ("model", "gt", "stereo")
 
 
+def depth_requirements(spec: str) -> tuple[bool, bool]:
+    """``(needs_gt_depth, needs_stereo)`` of the source ``spec`` names, without loading it (so a
+    frame source can be checked before a model is loaded)."""
+    if spec == "gt":
+        return GtDepthSource.needs_gt_depth, GtDepthSource.needs_stereo
+    if spec == "stereo":
+        return StereoDepthSource.needs_gt_depth, StereoDepthSource.needs_stereo
+    return OnnxDepthSource.needs_gt_depth, OnnxDepthSource.needs_stereo
+
+
 def make_depth_source(
     spec: str,
     *,
@@ -57,5 +67,6 @@ __all__ = [
     "OnnxDepthSource",
     "StereoConfig",
     "StereoDepthSource",
+    "depth_requirements",
     "make_depth_source",
 ]

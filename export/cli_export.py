@@ -9,6 +9,9 @@ random inputs at two sizes and on frames of --calib-frames (max abs difference u
 the first --calib-count frames) and reports each file's size, speed (--threads, batch 1, at the
 training size) and depth change on the remaining frames (abs rel against the fp32 depth after
 median scaling; against ground truth too when the frames have depth, e.g. ``synthetic``).
+int8 stores weights as --int8-scheme says (default u8u8: the same exact integer arithmetic on
+x86 CPUs with and without VNNI; u8s8 saturates on CPUs without VNNI). The variants' figures
+depend on the CPU, so its line (model, AVX2, AVX-512, VNNI) heads them and goes into --json.
 A failed check leaves any earlier file at --out untouched.
 """
 
@@ -20,6 +23,8 @@ from pathlib import Path
 
 #: Frames of the calibration source used for the real-image parity check.
 PARITY_FRAMES = 4
+#: Kept in step with export.quantize.INT8_SCHEMES (imported lazily there: onnx is a training extra).
+INT8_SCHEME_CHOICES = ("u8u8", "u8s8-reduce-range", "u8s8")
 
 
 def _width(text: str) -> float | None:
@@ -57,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="frames used for int8 calibration (default 24); the later ones evaluate the variants")
     parser.add_argument("--calib-method", choices=("percentile", "minmax", "entropy"), default="percentile",
                         help="int8 activation range calibration (default percentile)")
+    parser.add_argument("--int8-scheme", choices=INT8_SCHEME_CHOICES, default=INT8_SCHEME_CHOICES[0],
+                        help="int8 weights: u8u8 (default; uint8, right with and without VNNI), u8s8-reduce-range "
+                             "(7-bit int8), u8s8 (8-bit int8; saturates on x86 CPUs without VNNI)")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime threads for the speed report (default 2)")
     parser.add_argument("--runs", type=int, default=20, help="timed runs per variant (median reported; default 20)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -76,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     from export.quantize import convert_fp16, quantize_int8
     from export.variants import evaluate_variants
+    from vo.cpu_info import describe_cpu, read_cpu_info
     from vo.errors import ConfigError, DataError
     from vo.trajectory_io import atomic_write_text
 
@@ -99,15 +108,19 @@ def main(argv: list[str] | None = None) -> int:
             raise DataError(f"{frames.source}: {len(frames)} frames; need more than --calib-count {args.calib_count} "
                             "(calibration and evaluation frames are disjoint)")
         props = read_metadata(args.out)
+        cpu = read_cpu_info()
+        report["cpu"] = cpu.to_dict()
         paths = {"fp32": args.out}
         if args.fp16:
             paths["fp16"] = convert_fp16(args.out, variant_path(args.out, "fp16"))
         if args.int8:
             paths["int8"] = quantize_int8(args.out, variant_path(args.out, "int8"), normalize_images(calib.images, props),
-                                          method=args.calib_method, calibration_source=calib.source,
-                                          progress=not args.no_progress)
+                                          method=args.calib_method, scheme=args.int8_scheme,
+                                          calibration_source=calib.source, progress=not args.no_progress)
+        print(describe_cpu(cpu))
+        int8_note = f", int8 {args.int8_scheme}" if args.int8 else ""
         print(f"variants at {width}x{height}, batch 1, {args.threads} threads; depth change on {len(held_out)} frames "
-              f"not used for calibration ({len(calib)} calibration frames, {args.calib_method}):")
+              f"not used for calibration ({len(calib)} calibration frames, {args.calib_method}{int8_note}):")
         variants = evaluate_variants(paths, normalize_images(held_out.images, props), held_out.depths,
                                      threads=args.threads, runs=args.runs)
         for variant in variants:

@@ -2,7 +2,8 @@
 
 The network is an UNTRAINED narrow DepthNet (width 0.125, every layer 4-64 channels) at a small
 training size, so the whole file runs in seconds; its depth is meaningless but its arithmetic is
-the real network's.
+the real network's. The int8 checks hold on every CPU kind (AVX2 only, AVX-512, VNNI): the default
+scheme's integer arithmetic does not depend on it, so nothing here is skipped by CPU type.
 """
 
 from __future__ import annotations
@@ -13,11 +14,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import onnx
+import onnxruntime as ort
 import pytest
 
 torch = pytest.importorskip("torch")
 
 from export.cli import main as vo_export  # noqa: E402
+from export.cli_export import INT8_SCHEME_CHOICES  # noqa: E402
 from export.frames import FRAME_LIMIT, load_folder_frames  # noqa: E402
 from export.onnx import (  # noqa: E402
     PARITY_TOLERANCE,
@@ -27,6 +30,7 @@ from export.onnx import (  # noqa: E402
     make_session,
     normalize_images,
 )
+from export.quantize import DEFAULT_INT8_SCHEME, INT8_SCHEMES, quantize_int8  # noqa: E402
 from export.variants import predict_inverse_depth  # noqa: E402
 from training.nets.depth import DepthNet, normalize_input  # noqa: E402
 from vo.data import Frame  # noqa: E402
@@ -77,6 +81,36 @@ def exported(tmp_path_factory: pytest.TempPathFactory, net: DepthNet, kitti_seq:
 def _torch_inv(net: DepthNet, x: np.ndarray) -> np.ndarray:
     with torch.inference_mode():
         return net(torch.from_numpy(x))[0].numpy()
+
+
+def _kitti_inputs(kitti_seq: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The calibration frames (the first CALIB_COUNT) and the held-out ones, normalised, at the training size."""
+    calib, held_out = load_folder_frames(kitti_seq, (160, 48), FRAME_LIMIT).split(CALIB_COUNT)
+    props = {"ddvo.pixel_mean": "[127, 127, 127]", "ddvo.pixel_std": "[127, 127, 127]"}
+    return normalize_images(calib.images, props), normalize_images(held_out.images, props)
+
+
+def _int8_against_fp32(fp32: Path, int8: Path, x: np.ndarray) -> dict[str, float]:
+    """How int8's inverse depth follows fp32's on ``x``: std ratio, correlation, RMS error over fp32's std."""
+    ref = predict_inverse_depth(make_session(fp32, threads=1), x)
+    got = predict_inverse_depth(make_session(int8, threads=1), x)
+    return {"std_ratio": float(np.std(got) / np.std(ref)), "corr": float(np.corrcoef(got.ravel(), ref.ravel())[0, 1]),
+            "rms_over_std": float(np.sqrt(np.mean((got - ref) ** 2)) / np.std(ref))}
+
+
+def _assert_int8_follows_fp32(stats: dict[str, float]) -> None:
+    """Tolerances that a right int8 meets on any CPU and the known broken ones fail.
+
+    Measured on the untrained net (CPU with AVX2, without VNNI), u8u8 and u8s8-reduce-range with
+    the float head: std ratio 0.99-1.00, correlation 0.999, RMS error 0.04-0.06 of fp32's std.
+    Broken: u8s8 without VNNI (16-bit saturation) std ratio 0.87, RMS error 0.34 std, and with the
+    head quantised as well (the former default) std ratio 0.47, correlation 0.88, RMS error 1.66 std
+    (a shifted, flattened map); u8u8 with the head quantised: correlation 0.975, RMS error 0.23 std
+    (8-bit steps of the output); calibrated on unnormalised frames: a constant output.
+    """
+    assert 0.85 < stats["std_ratio"] < 1.15, stats
+    assert stats["corr"] > 0.99, stats
+    assert stats["rms_over_std"] < 0.15, stats
 
 
 def test_model_follows_the_contract(exported: dict[str, Path]) -> None:
@@ -141,7 +175,9 @@ def test_runtime_source_gives_torch_depth(exported: dict[str, Path], net: DepthN
 
 
 def test_int8_and_fp16_variants_are_written_and_reported(exported: dict[str, Path]) -> None:
-    report = {v["name"]: v for v in json.loads(exported["report"].read_text())["variants"]}
+    full = json.loads(exported["report"].read_text())
+    assert {"model", "cores", "avx2", "avx512f", "vnni", "fma"} <= set(full["cpu"])  # figures depend on the CPU
+    report = {v["name"]: v for v in full["variants"]}
     assert set(report) == {"fp32", "fp16", "int8"}
     assert report["fp32"]["abs_rel_vs_fp32"] == 0.0
     assert all(v["frames"] == min(51, FRAME_LIMIT) - CALIB_COUNT for v in report.values())  # disjoint from calibration
@@ -153,26 +189,84 @@ def test_int8_and_fp16_variants_are_written_and_reported(exported: dict[str, Pat
     conv_weights = {n.input[1] for n in fp16.graph.node if n.op_type == "Conv"}
     assert {t.data_type for t in fp16.graph.initializer if t.name in conv_weights} == {onnx.TensorProto.FLOAT16}
     # An untrained net's depth varies little (pixel std about 0.5 % of its mean), so a median-scaled
-    # abs rel cannot be large, whatever int8 does: the report's figure (measured about 0.1 %) is
-    # only bounded loosely here; fp16 (11-bit mantissa) changes depth by ~1e-5 (bound 5e-3).
-    assert 0.0 < report["int8"]["abs_rel_vs_fp32"] < 0.02
+    # abs rel is small whatever int8 does: measured 0.017 % (u8u8, float head); u8s8 saturating on
+    # a CPU without VNNI gave 0.07-0.24 %, u8u8 with the head quantised 0.11 %. fp16 (11-bit
+    # mantissa) changes depth by ~1e-5 (bound 5e-3).
+    assert 0.0 < report["int8"]["abs_rel_vs_fp32"] < 0.0006
     assert 0.0 < report["fp16"]["abs_rel_vs_fp32"] < 0.005
     assert report["int8"]["size_mb"] < 0.5 * report["fp32"]["size_mb"]
 
 
 def test_int8_keeps_the_spatial_pattern_of_the_depth(exported: dict[str, Path], kitti_seq: Path) -> None:
-    """The meaningful int8 check: does its inverse depth still follow fp32's across pixels?
+    """The meaningful int8 check: does vo-export's int8 inverse depth still follow fp32's across pixels?
 
-    Measured: correlation 0.975 over the held-out frames. A calibration on unnormalised frames
-    (0..255, about 100x the true input range) makes the first layer's quantisation step wider than
-    the input's whole range, and the output becomes constant (correlation undefined / 0).
+    On held-out real frames; see :func:`_assert_int8_follows_fp32` for what broken variants give.
     """
-    held_out = load_folder_frames(kitti_seq, (160, 48), FRAME_LIMIT).split(CALIB_COUNT)[1]
-    x = normalize_images(held_out.images, {"ddvo.pixel_mean": "[127, 127, 127]", "ddvo.pixel_std": "[127, 127, 127]"})
+    x = _kitti_inputs(kitti_seq)[1]
+    _assert_int8_follows_fp32(_int8_against_fp32(exported["model"], exported["folder"] / "model.int8.onnx", x))
+
+
+@pytest.mark.parametrize("scheme", ["u8u8", "u8s8-reduce-range"])
+def test_saturation_free_int8_schemes_follow_fp32(tmp_path: Path, exported: dict[str, Path], kitti_seq: Path,
+                                                  scheme: str) -> None:
+    """Both schemes without 16-bit saturation on x86 (with or without VNNI) meet the same tolerances."""
+    calibration, x = _kitti_inputs(kitti_seq)
+    int8 = quantize_int8(exported["model"], tmp_path / f"{scheme}.onnx", calibration, scheme=scheme, progress=False)
+    _assert_int8_follows_fp32(_int8_against_fp32(exported["model"], int8, x))
+
+
+def test_int8_runs_integer_convolutions_in_the_recorded_scheme(tmp_path: Path, exported: dict[str, Path]) -> None:
+    """The default scheme is recorded; onnxruntime runs every convolution but the head's in integers.
+
+    Without the fusion into QLinearConv, the int8 file would compute in float from dequantised
+    weights and its accuracy tests would say nothing about integer arithmetic.
+    """
+    path = exported["folder"] / "model.int8.onnx"
+    model = onnx.load(str(path))
+    scheme = json.loads({p.key: p.value for p in model.metadata_props}["ddvo.int8_scheme"])
+    assert scheme["name"] == DEFAULT_INT8_SCHEME == "u8u8"
+    assert (scheme["activations"], scheme["weights"], scheme["weight_bits"]) == ("uint8", "uint8", 8)
+    assert scheme["note"] == INT8_SCHEMES["u8u8"].note
+    float_ops = {n.name: n.op_type for n in model.graph.node if n.name in scheme["float_nodes"]}
+    assert sorted(float_ops.values()) == ["Add", "Conv", "Mul", "Sigmoid"]
+    stored = {t.name: t.data_type for t in model.graph.initializer}
+    dequantized = {n.output[0]: n.input[0] for n in model.graph.node if n.op_type == "DequantizeLinear"}
+    conv_weights = [stored.get(dequantized.get(n.input[1], n.input[1])) for n in model.graph.node if n.op_type == "Conv"]
+    assert conv_weights.count(onnx.TensorProto.UINT8) == len(conv_weights) - 1  # all but the float head
+    assert conv_weights.count(onnx.TensorProto.FLOAT) == 1
+    options = ort.SessionOptions()
+    options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    optimized = [n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node]
+    assert optimized.count("QLinearConv") == len(conv_weights) - 1
+
+
+def test_int8_integer_kernels_compute_what_the_quantised_graph_means(exported: dict[str, Path], kitti_seq: Path) -> None:
+    """onnxruntime's fused integer convolutions against the same QDQ graph run unfused, in float.
+
+    Unfused, every DequantizeLinear -> Conv runs in float32: the quantised model as defined, which
+    exact integer arithmetic reproduces up to rounding, whatever the CPU. Measured: RMS difference
+    0.011 of fp32's std (u8u8); u8s8's kernels on a CPU without VNNI: 0.35 (16-bit saturation).
+    """
+    x = _kitti_inputs(kitti_seq)[1]
+    path = exported["folder"] / "model.int8.onnx"
+    runs = {}
+    for level in (ort.GraphOptimizationLevel.ORT_ENABLE_ALL, ort.GraphOptimizationLevel.ORT_DISABLE_ALL):
+        options = ort.SessionOptions()
+        options.graph_optimization_level = level
+        options.intra_op_num_threads = 1
+        runs[level] = predict_inverse_depth(ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"]), x)
+    fused, unfused = runs.values()
     ref = predict_inverse_depth(make_session(exported["model"], threads=1), x)
-    int8 = predict_inverse_depth(make_session(exported["folder"] / "model.int8.onnx", threads=1), x)
-    assert np.std(int8) > 0.5 * np.std(ref)
-    assert np.corrcoef(int8.ravel(), ref.ravel())[0, 1] > 0.9
+    assert np.sqrt(np.mean((fused - unfused) ** 2)) < 0.03 * np.std(ref)
+
+
+def test_int8_schemes_are_the_cli_choices_and_unknown_ones_fail(tmp_path: Path, exported: dict[str, Path]) -> None:
+    assert INT8_SCHEME_CHOICES == tuple(INT8_SCHEMES) and INT8_SCHEME_CHOICES[0] == DEFAULT_INT8_SCHEME
+    calibration = np.zeros((1, 3, *TRAIN_HW), np.float32)
+    with pytest.raises(ModelError, match=f"{exported['model']}: unknown int8 scheme 'u4u4'"):
+        quantize_int8(exported["model"], tmp_path / "m.onnx", calibration, scheme="u4u4", progress=False)
+    assert not (tmp_path / "m.onnx").exists()
 
 
 def test_self_check_fails_against_other_weights(exported: dict[str, Path]) -> None:

@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO / "tests"))
 
 from dvo_scene import load_tum_pair, open3d_odometry, pose_errors  # noqa: E402
 
+from vo.cpu_info import describe_cpu  # noqa: E402
 from vo.data.images import to_gray  # noqa: E402
 from vo.data.kitti import KittiOdometrySequence  # noqa: E402
 from vo.data.synth import default_cache_dir, ensure_sequence  # noqa: E402
@@ -160,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="also run Open3D on the synthetic pairs with depth_diff_max 0.5, 1, 2 and 4 m")
     parser.add_argument("--seq", default="00", help="synthetic sequence id (default 00)")
     args = parser.parse_args(argv)
+    print(describe_cpu())
     import open3d as o3d
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)

@@ -17,6 +17,8 @@ import statistics
 import subprocess
 import sys
 
+from vo.cpu_info import describe_cpu
+
 _CHILD = """
 import json, sys, time, torch
 from training.nets import DepthNet
@@ -61,6 +63,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3,
                         help="subprocesses per setting, interleaved; the median is reported (other load on the CPU shows as outliers)")
     args = parser.parse_args()
+    print(describe_cpu())
     runs: dict[str | None, list[dict]] = {None: [], "avx2": []}
     for _ in range(args.repeats):
         for capability in runs:

@@ -167,6 +167,10 @@ def main() -> None:
     if args.child:
         child(args)
         return
+    from vo.cpu_info import describe_cpu, read_cpu_info
+
+    cpu = read_cpu_info()
+    print(describe_cpu(cpu))
     scaling = graph_scaling(args.long, args.short)
     print(f"pose graph online, CPU ms per frame: frames {args.short}-{2 * args.short} {scaling['first_ms']:.3f}, last {args.short} of "
           f"{args.long} {scaling['last_ms']:.3f} (ratio {scaling['last_ms'] / scaling['first_ms']:.2f}); final batch "
@@ -203,7 +207,8 @@ def main() -> None:
               f"{long_['python_heap_peak_mb']:.1f} MB, held at the end {short['python_heap_end_mb']:.1f} -> "
               f"{long_['python_heap_end_mb']:.1f} MB")
     if args.json:
-        args.json.write_text(json.dumps({"runs": runs, "model": str(model), "graph_scaling": scaling}, indent=1) + "\n")
+        args.json.write_text(json.dumps({"cpu": cpu.to_dict(), "runs": runs, "model": str(model),
+                                         "graph_scaling": scaling}, indent=1) + "\n")
 
 
 if __name__ == "__main__":

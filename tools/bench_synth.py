@@ -17,6 +17,7 @@ import resource
 import tempfile
 import time
 
+from vo.cpu_info import describe_cpu
 from vo.data.synth.materials import texture_library
 from vo.data.synth.writer import make_params, write_sequence
 
@@ -35,6 +36,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3, help="number of timed runs (default 3)")
     p.add_argument("--moving-object", action="store_true", help="include the moving car")
     args = p.parse_args()
+    print(describe_cpu())
     t0 = time.perf_counter()
     texture_library()
     print(f"textures (once per process): {time.perf_counter() - t0:.2f} s")

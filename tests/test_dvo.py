@@ -166,21 +166,21 @@ def test_pyramid_levels_are_consistent(reference_view):
     assert images[2][v, u] == pytest.approx(centre_v * 416 + centre_u, abs=1e-2)
 
 
-def test_depth_edges_are_masked_and_planes_kept() -> None:
-    from vo.dvo import _depth_edges
+def testdepth_edges_are_masked_and_planes_kept() -> None:
+    from vo.dvo import depth_edges
 
     H, W, cy, fy = 128, 416, 64.0, 350.0
     rows = np.arange(H, dtype=np.float64)[:, None] * np.ones((1, W))
     road = np.where(rows > cy, 1.65 * fy / np.maximum(rows - cy, 1e-9), 0.0)  # z = f h / (v - cy)
-    edges = _depth_edges(road, 0.05)
+    edges = depth_edges(road, 0.05)
     assert not edges[int(cy) + 21:].any()  # log z changes by 1/(v - cy) per row: under 0.05 from 20 rows down
     step = np.full((H, W), 10.0)
     step[:, W // 2:] = 30.0
-    edges = _depth_edges(step * 3.7, 0.05)  # unit-free: any scale of the depth gives the same mask
+    edges = depth_edges(step * 3.7, 0.05)  # unit-free: any scale of the depth gives the same mask
     assert edges[:, W // 2 - 2: W // 2].all() and edges.sum() == 2 * (H - 2)
 
 
-def test_masking_depth_edges_helps_with_blurred_depth(tmp_path) -> None:
+def test_maskingdepth_edges_helps_with_blurred_depth(tmp_path) -> None:
     """A resized (blurred at its edges) ground-truth depth, as a network at half resolution gives:
     DVO along a rendered street is markedly more accurate without the depth-edge pixels."""
     import cv2

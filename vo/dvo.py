@@ -176,7 +176,7 @@ def _usable_levels(shape: tuple[int, int], config: DvoConfig) -> int:
     return levels
 
 
-def _depth_edges(depth: np.ndarray, threshold: float) -> np.ndarray:
+def depth_edges(depth: np.ndarray, threshold: float) -> np.ndarray:
     """Interior mask (H-2, W-2): |central-difference gradient of log depth| above ``threshold``,
     or a neighbour without depth."""
     valid = depth > 0
@@ -197,7 +197,7 @@ def _build_level(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: Dvo
     mag = np.abs(gx) + np.abs(gy)
     usable = (depth[1:-1, 1:-1] > 0) & (mag > 0)
     if config.max_depth_gradient > 0:
-        usable &= ~_depth_edges(depth, config.max_depth_gradient * 2**level)
+        usable &= ~depth_edges(depth, config.max_depth_gradient * 2**level)
     idx = np.flatnonzero(usable)
     keep = int(np.ceil(config.pixel_fraction * idx.size))
     if 0 < keep < idx.size and keep >= config.min_pixels:

@@ -41,6 +41,7 @@ from vo.eval import TrajectoryEvaluation, evaluate_trajectory
 from vo.geometry import resize_intrinsics, se3_inverse
 from vo.graph import PoseGraph
 from vo.keyframe_map import KeyframeMap
+from vo.mapping import LocalMapper
 from vo.outputs import StagedOutputDir, write_json, write_map_ply, write_trajectories
 from vo.pose_buffer import PoseBuffer
 from vo.run_config import RunConfig
@@ -49,7 +50,7 @@ from vo.trajectory_io import Trajectory
 
 log = logging.getLogger(__name__)
 
-STAGES = ("read", "depth", "tracking", "graph", "graph_final", "viz", "output")
+STAGES = ("read", "depth", "tracking", "mapping", "graph", "graph_final", "viz", "output")
 
 
 class FrameSource(Protocol):
@@ -77,6 +78,8 @@ class FrameObserver(Protocol):
     def wants_map(self, is_keyframe: bool) -> bool: ...
 
     def log_map(self, points_xyz: np.ndarray, colors: np.ndarray) -> None: ...
+
+    def log_window_points(self, points_xyz: np.ndarray) -> None: ...
 
     def log_final(self, positions_xyz: np.ndarray) -> None: ...
 
@@ -126,6 +129,18 @@ class _TimedGraph:
                 return attr(*args, **kwargs)
 
         return timed
+
+
+class _TimedMapper:
+    """A :class:`LocalMapper` whose bundle adjustments are charged to the ``mapping`` stage."""
+
+    def __init__(self, mapper: LocalMapper, timer: StageTimer) -> None:
+        self._mapper = mapper
+        self._timer = timer
+
+    def add_keyframe(self, *args: Any, **kwargs: Any) -> Any:
+        with self._timer("mapping"):
+            return self._mapper.add_keyframe(*args, **kwargs)
 
 
 _FRAME_DTYPE = np.dtype([
@@ -236,6 +251,8 @@ class RunResult:
             frames), or None.
         dropped_frames: indices of the frames that could not be read (skipped).
         graph_stats: the pose graph's fallbacks (:class:`vo.graph.GraphStats`), or None without a graph.
+        mapping_stats: the bundle adjustment's timings and sizes (:meth:`vo.mapping.LocalMapper.summary`),
+            or None when it is off.
     """
 
     frames: FrameLog
@@ -252,6 +269,7 @@ class RunResult:
     failure: RunFailure | None = None
     dropped_frames: tuple[int, ...] = ()
     graph_stats: dict[str, Any] | None = None
+    mapping_stats: dict[str, Any] | None = None
 
 
 class _StopFlag:
@@ -343,6 +361,7 @@ class _Loop:
         self.frames = FrameLog()
         self.tracker: Tracker | None = None
         self.graph: PoseGraph | None = None
+        self.mapper: LocalMapper | None = None
         self.kmap: KeyframeMap | None = None
         self.final_map: KeyframeMap | None = None
         self.K_work: np.ndarray | None = None
@@ -388,6 +407,8 @@ class _Loop:
                 observer.log_frame(tracked, work.image, depth.depth, self.fps(start))
                 if self.kmap is not None and observer.wants_map(tracked.is_keyframe):
                     observer.log_map(*self.kmap.points())
+                if self.mapper is not None and tracked.is_keyframe:
+                    observer.log_window_points(self.mapper.points_world())
         return True
 
     def _drop(self, frame: UnreadableFrame) -> bool:
@@ -416,9 +437,11 @@ class _Loop:
         voxel = _map_voxel_size(config, depth)
         if config.map.enabled:
             self.final_map = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
+        self.mapper = LocalMapper(work.K, config.ba, metric=metric) if config.ba.enabled else None
         self.tracker = Tracker(work.K, config.tracking,
                                None if self.graph is None else _TimedGraph(self.graph, self.timer),
-                               point_map=self.final_map)
+                               point_map=self.final_map,
+                               mapper=None if self.mapper is None else _TimedMapper(self.mapper, self.timer))
         if config.map.enabled and self.observer is not None:
             self.kmap = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
         if self.observer is not None and self.source.gt is not None:
@@ -459,6 +482,7 @@ class _Loop:
             interrupted=self.interrupted, working_size=self.size, K=self.K_work, depth_metric=self.depth_metric,
             map=self.final_map, failure=self.failure, dropped_frames=tuple(self.dropped),
             graph_stats=None if self.graph is None else self.graph.stats.to_dict(),
+            mapping_stats=None if self.mapper is None else self.mapper.summary(),
         )
 
 
@@ -656,6 +680,7 @@ def _run_info(request: RunRequest, name: str, spec: str, config: RunConfig, resu
         "interrupted": result.interrupted,
         "failure": None if result.failure is None else result.failure.to_dict(),
         "graph": result.graph_stats,
+        "mapping": result.mapping_stats,
         "evaluation": None if evaluation is None else evaluation.to_dict(),
         "evaluation_error": evaluation_error,
     }

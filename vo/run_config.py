@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from vo.depth.stereo import StereoConfig
 from vo.errors import ConfigError
 from vo.graph import GraphConfig
+from vo.mapping import BAConfig
 from vo.tracking import TrackingConfig
 
 RERUN_MODES = ("off", "save", "live")
@@ -104,6 +105,7 @@ class RunConfig:
         depth: the depth source.
         tracking: keyframes, motion model, scale (``vo.tracking.TrackingConfig``).
         graph: pose-graph smoothing (``vo.graph.GraphConfig``).
+        ba: the local photometric bundle adjustment over the keyframe window (``vo.mapping.BAConfig``).
         rerun: the Rerun view.
         map: the keyframe point map.
     """
@@ -118,6 +120,7 @@ class RunConfig:
     depth: DepthConfig = field(default_factory=DepthConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
+    ba: BAConfig = field(default_factory=BAConfig)
     rerun: RerunConfig = field(default_factory=RerunConfig)
     map: MapConfig = field(default_factory=MapConfig)
 

@@ -27,6 +27,7 @@ from vo.errors import ConfigError
 from vo.geometry import orthonormalize, rotation_angle_deg, se3_inverse, strided_intrinsics, unproject
 from vo.graph import PoseGraph, block_diagonal_information
 from vo.keyframe_map import KeyframeMap
+from vo.mapping import LocalMapper
 from vo.pose_buffer import PoseBuffer
 from vo.scale import align_depth_scale, ground_plane_height
 
@@ -156,14 +157,19 @@ class Tracker:
         graph: pose graph fed with every measurement (None: no smoothing).
         point_map: bounded map that receives the points of keyframes older than the last
             ``config.map_keyframes`` (None: they are dropped).
+        mapper: the local bundle adjustment (:class:`vo.mapping.LocalMapper`) that every new
+            keyframe goes through: its refined pose and depth replace the tracked pose and the
+            source's depth for the front end, the refined poses of the older keyframes replace
+            theirs, and its relative pose goes to the graph (None: the front end alone).
     """
 
     def __init__(self, K: np.ndarray, config: TrackingConfig = TrackingConfig(), graph: PoseGraph | None = None,
-                 *, point_map: KeyframeMap | None = None):
+                 *, point_map: KeyframeMap | None = None, mapper: LocalMapper | None = None):
         self.K = np.asarray(K, dtype=np.float64)
         self.config = config
         self.graph = graph
         self.point_map = point_map
+        self.mapper = mapper
         self._keyframes: deque[_Keyframe] = deque(maxlen=1 + max(0, config.extra_keyframes))
         self._map: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._poses = PoseBuffer()
@@ -217,7 +223,7 @@ class Tracker:
         new_kf = (ok and self._needs_keyframe(kf, result)) or self._failures >= self.config.lost_after
         scale = None
         if new_kf:
-            scale = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf)
+            scale, T_world_cur = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf)
             self._failures = 0
         self._record(index, T_world_cur)
         return TrackedFrame(
@@ -342,7 +348,8 @@ class Tracker:
         )
 
     def _new_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, colour: np.ndarray | None,
-                      T_world_cur: np.ndarray, prev: _Keyframe) -> float:
+                      T_world_cur: np.ndarray, prev: _Keyframe) -> tuple[float, np.ndarray]:
+        """The new keyframe's depth scale and its pose (refined by the mapper, if any)."""
         scale = self._metric_scale(depth)
         if scale is None and self.config.keyframe_scale == "source":
             scale = self._last_scale
@@ -355,8 +362,7 @@ class Tracker:
             logger.warning("keyframe %d: too little overlap to align the depth scale; reusing %.4g",
                            index, self._last_scale)
             scale = self._last_scale
-        self._push_keyframe(index, gray, depth, colour, T_world_cur, scale)
-        return scale
+        return scale, self._push_keyframe(index, gray, depth, colour, T_world_cur, scale)
 
     def _metric_scale(self, depth: np.ndarray) -> float | None:
         if self.config.camera_height is None:
@@ -368,9 +374,12 @@ class Tracker:
         return self.config.camera_height / plane.height
 
     def _push_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, colour: np.ndarray | None,
-                       T_world_cam: np.ndarray, scale: float) -> None:
+                       T_world_cam: np.ndarray, scale: float) -> np.ndarray:
+        """Make the frame a keyframe (through the mapper, if any); returns its pose."""
         d = np.asarray(depth, dtype=np.float32)
         d = np.where(np.isfinite(d) & (d > 0), d * np.float32(scale), 0.0).astype(np.float32)
+        if self.mapper is not None:
+            T_world_cam, d = self._map_keyframe(index, gray, d, T_world_cam)
         valid = d > 0
         median = float(np.median(d[valid])) if np.any(valid) else 1.0
         self._keyframes.append(_Keyframe(
@@ -384,6 +393,21 @@ class Tracker:
                 T = self.graph.estimate(old) if self.graph is not None else self._poses[old]
                 self.point_map.add(_to_world(p, T), c)
         self._last_scale = scale
+        return T_world_cam
+
+    def _map_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray,
+                      T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Run the bundle adjustment with the new keyframe; take its poses and refined depth."""
+        update = self.mapper.add_keyframe(index, gray, depth, T_world_cam)
+        for held in self._keyframes:
+            if held.index in update.poses:
+                held.T_world_cam = update.poses[held.index]
+        if self.graph is not None and update.relative is not None:
+            anchor, new, T_anchor_new, information = update.relative
+            if anchor != new:
+                self.graph.add_between(anchor, new, T_anchor_new, information)
+        refined = update.depth if update.depth is not None else depth
+        return update.poses.get(index, T_world_cam), refined
 
     def _subsample_points(self, gray: np.ndarray, depth: np.ndarray,
                           colour: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:

@@ -37,6 +37,7 @@ APPLICATION_ID = "ddvo-vo"
 #: Depth images are sent as uint16 with this many steps per metre (KITTI's PNG convention).
 DEPTH_STEPS_PER_UNIT = 256.0
 EST_COLOR = (255, 140, 0)
+WINDOW_COLOR = (255, 200, 0)  # the bundle adjustment's active points
 GT_COLOR = (60, 200, 60)
 
 
@@ -150,6 +151,10 @@ class RerunViewer:
     def log_map(self, points_xyz: np.ndarray, colors: np.ndarray) -> None:
         """The current keyframe map: world points (N, 3) and uint8 RGB colours (N, 3)."""
         self.rec.log("world/map", rr.Points3D(points_xyz, colors=colors, radii=rr.Radius.ui_points(1.5)))
+
+    def log_window_points(self, points_xyz: np.ndarray) -> None:
+        """The bundle adjustment's active points (N, 3), world coordinates, after each adjustment."""
+        self.rec.log("world/ba_window", rr.Points3D(points_xyz, colors=[WINDOW_COLOR], radii=rr.Radius.ui_points(2.5)))
 
     def log_final(self, positions_xyz: np.ndarray) -> None:
         """The smoothed trajectory (N, 3) after the final batch optimisation, at the last frame."""

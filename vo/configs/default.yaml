@@ -58,6 +58,23 @@ graph:  # pose-graph smoothing (``vo.graph.GraphConfig``).
   relinearize_skip: 1  # iSAM2 relinearisation settings.
   batch_max_iterations: 100  # Levenberg-Marquardt iterations of the final :meth:`PoseGraph.optimize`.
   min_eigen_ratio: 1e-06  # smallest eigenvalue of a measurement's information relative to its largest, after scaling rotation and translation to unit mean information each: caps each factor's condition number whatever the depth's unit, so a solve that saw only road or sky cannot make the online system singular.
+ba:  # the local photometric bundle adjustment over the keyframe window (``vo.mapping.BAConfig``; docs/mapping.md).
+  enabled: false  # run it at every new keyframe: refined keyframe poses and depth go to the front end and a relative pose to the graph. Off by default for now: 0.3-0.9 s per keyframe on 2 cores, and a small gain (docs/mapping.md).
+  window: 7  # keyframes in the window; the oldest is held fixed (gauge and scale).
+  points: 1500  # active points in the whole window (each keyframe hosts points / window).
+  prior_weight: 10000.0  # weight of a network's inverse depth as a prior on each point, per unit of relative inverse-depth error squared, in intensity^2 (1e4: a 1 % error costs like a 1.4-level residual).
+  prior_weight_metric: 1000000.0  # the same for metric depth (ground truth, stereo), usually better than a few keyframes triangulate (1e3 gave 3x the front end's ATE with exact depth on a synthetic world, 1e6 0.7x).
+  scale_weight: 1000000.0  # with prior_scale free: weight of (s_k - s_k-1)^2 between consecutive keyframes' prior scales (intensity^2 per unit^2).
+  iterations: 6  # Levenberg-Marquardt iterations per new keyframe.
+  huber_delta: 9.0  # Huber threshold of a photometric residual, intensity levels (DSO's).
+  gradient_c: 50.0  # DSO's gradient weight c^2 / (c^2 + |grad I|^2), intensity levels per pixel.
+  outlier_energy: 144.0  # a point whose gradient-weighted mean squared residual per pattern pixel exceeds this after the solve is dropped (occlusion, moving object).
+  min_scale: 0.8  # a point is compared in another keyframe only where its pattern appears at least this fraction of its host size (looking back along a forward drive the older keyframe has less detail: median residual 7-24 levels against 3-6 forwards, biased, not noisy).
+  min_gradient: 6.0  # a point's gradient must beat its cell's median by this (intensity levels per pixel).
+  block: 16  # point selection takes the strongest pixel per block x block cell, then halves the cell until the keyframe's share is met.
+  prior_scale: fixed  # fixed (every prior at scale 1), free (each keyframe's prior gets its own scale, tied by the overlap and scale_weight) or auto (free for relative-unit depth); free drifted on a synthetic world with the shipped model (ATE 1.06 m against 0.28 m fixed, 0.33 m without bundle adjustment).
+  refine_depth: true  # rebuild each new keyframe's dense depth for the front end from its refined points (a smooth correction per 32-pixel cell).
+  graph_information_scale: 1.0  # factor on the information of the oldest-to-newest relative pose handed to the pose graph; 0 adds none.
 rerun:  # the Rerun view.
   mode: "off"  # ``off``, ``save`` (write an .rrd, headless) or ``live`` (spawn or connect to a viewer).
   path: ""  # the .rrd file for ``save``; empty means ``OUT/NN.rrd``.

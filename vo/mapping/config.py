@@ -1,0 +1,89 @@
+"""Settings of the local photometric bundle adjustment (``ba`` in ``vo/configs/default.yaml``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from vo.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class BAConfig:
+    """Settings of :class:`vo.mapping.LocalMapper`.
+
+    Attributes:
+        enabled: run the bundle adjustment at every new keyframe (False: the tracker takes each
+            keyframe's depth as given, the front end alone). Off by default for now: it costs
+            0.3-0.9 s per keyframe on 2 cores and its gain is small (docs/mapping.md).
+        window: keyframes in the window (the oldest one is held fixed: it sets the gauge).
+        points: active points in the whole window; each keyframe hosts ``points / window``.
+        prior_weight: weight of a relative-unit depth source's (a network's) inverse depth as a
+            prior on each point, per unit of relative inverse-depth error squared, in the
+            photometric residuals' units (intensity^2): 1e4 means a 1 % depth error costs as much
+            as a 1.4 intensity-level residual. The images decide where they can; the prior
+            holds the rest.
+        prior_weight_metric: the same for metric depth (ground truth, stereo), which is
+            usually better than what a few keyframes triangulate: with 1e3 instead, exact depth
+            gave 3x the ATE of the front end alone on a synthetic world, with 1e6 0.7x.
+        scale_weight: with free prior scales, the weight of ``(s_k - s_k-1)^2`` between
+            consecutive keyframes (intensity^2 per unit^2): 1e6 makes a 1 % jump cost 100,
+            about a few residuals at the Huber threshold, so the network's frame-to-frame drift
+            is followed where the images say so, and a keyframe whose points nothing else sees
+            yet keeps its predecessor's scale.
+        iterations: Levenberg-Marquardt iterations per new keyframe.
+        huber_delta: Huber threshold of a photometric residual, intensity levels (DSO: 9).
+        gradient_c: DSO's gradient weight ``c^2 / (c^2 + |grad I|^2)`` (intensity levels per
+            pixel): high-gradient pixels are more sensitive to sub-pixel error.
+        outlier_energy: a point whose mean squared residual per pixel of its pattern exceeds
+            this (after the solve) is dropped: an occlusion or a moving object.
+        min_scale: a point is compared in another keyframe only where its pattern appears at
+            least this fraction of its size in the host (``z_host / z_target``): looking back
+            along a forward drive the older keyframe has less detail there, and the residual is
+            biased rather than noisy (measured on a synthetic world with exact depth and poses:
+            median residual 3-6 levels forwards, 7-24 backwards).
+        min_gradient: pixels with a smaller gradient magnitude are not selected as points.
+        block: point selection keeps the strongest pixel of each ``block`` x ``block`` cell
+            (several passes with halved thresholds until the keyframe's share is met).
+        prior_scale: ``free``: each keyframe's depth prior gets a scale of its own (a network's
+            unit drifts from frame to frame; the overlap between keyframes ties the scales, the
+            fixed oldest keyframe sets it); ``fixed``: every prior at scale 1; ``auto``: free for
+            relative-unit depth, fixed for metric depth (ground truth, stereo). Default ``fixed``:
+            free scales drifted (a synthetic world with the shipped model: ATE 0.33 m without
+            bundle adjustment, 1.06 m with free scales, 0.28 m with fixed ones).
+        refine_depth: rebuild each new keyframe's dense depth for the front end from the refined
+            points (a smooth per-region correction of the source's depth).
+        graph_information_scale: factor on the information of the relative pose (oldest
+            keyframe of the window to the newest) handed to the pose graph; 0 adds none.
+    """
+
+    enabled: bool = False
+    window: int = 7
+    points: int = 1500
+    prior_weight: float = 1e4
+    prior_weight_metric: float = 1e6
+    scale_weight: float = 1e6
+    iterations: int = 6
+    huber_delta: float = 9.0
+    gradient_c: float = 50.0
+    outlier_energy: float = 144.0
+    min_scale: float = 0.8
+    min_gradient: float = 6.0
+    block: int = 16
+    prior_scale: str = "fixed"
+    refine_depth: bool = True
+    graph_information_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.window < 2:
+            raise ConfigError(f"ba.window must be at least 2 keyframes, got {self.window}")
+        if self.points < self.window:
+            raise ConfigError(f"ba.points must be at least ba.window ({self.window}), got {self.points}")
+        if not (self.prior_weight > 0 and self.prior_weight_metric > 0):
+            raise ConfigError(f"ba.prior_weight and ba.prior_weight_metric must be positive, got "
+                              f"{self.prior_weight}, {self.prior_weight_metric}")
+        if self.iterations < 1:
+            raise ConfigError(f"ba.iterations must be at least 1, got {self.iterations}")
+        if self.prior_scale not in ("auto", "free", "fixed"):
+            raise ConfigError(f"ba.prior_scale must be auto, free or fixed, got {self.prior_scale!r}")
+        if self.block < 4:
+            raise ConfigError(f"ba.block must be at least 4 pixels, got {self.block}")

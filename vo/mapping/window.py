@@ -304,16 +304,39 @@ class LocalMapper:
         return anchor.index, newest.index, se3_inverse(anchor.T_world_cam) @ newest.T_world_cam, info
 
     def _refined_depth(self, kf: _Keyframe) -> np.ndarray:
-        """The keyframe's depth corrected by its refined points: the log ratio of refined to given
-        depth, averaged per cell of 32 pixels (cells without points take the median of all),
-        smoothed, and applied to the dense depth."""
-        ok = kf.active & (kf.observed > 0)
-        if ok.sum() < 10:
-            return (kf.depth / np.float32(kf.scale)).astype(np.float32)
+        """The new keyframe's depth corrected by the window's refined points: every active,
+        observed point of the other keyframes projected into it (their refined depth against
+        the source's depth at the pixel they land on), and its own points; the log ratio of
+        refined to given depth is averaged per cell of 32 pixels (cells without points take the
+        median of all), smoothed, and applied to the dense depth (DSO tracks against the window's
+        projected points; our DVO needs a dense map)."""
         H, W = kf.depth.shape
-        log_ratio = -np.log(kf.inv_depth[ok] / kf.prior[ok])  # log(refined depth / given depth)
+        us, vs, ratios = [], [], []
+        T_cam_world = se3_inverse(kf.T_world_cam)
+        K_inv = np.linalg.inv(self.K)
+        for other in self.keyframes:
+            ok = other.active & (other.observed > 0)
+            if not ok.any():
+                continue
+            rays = np.stack([K_inv[0, 0] * other.u[ok] + K_inv[0, 2], K_inv[1, 1] * other.v[ok] + K_inv[1, 2],
+                             np.ones(int(ok.sum()))], axis=-1)
+            X = (rays / other.inv_depth[ok][:, None]) @ (T_cam_world @ other.T_world_cam)[:3, :3].T
+            X += (T_cam_world @ other.T_world_cam)[:3, 3]
+            z = X[:, 2]
+            front = z > 1e-6
+            u = np.round(self.K[0, 0] * X[:, 0] / np.where(front, z, 1.0) + self.K[0, 2]).astype(np.int64)
+            v = np.round(self.K[1, 1] * X[:, 1] / np.where(front, z, 1.0) + self.K[1, 2]).astype(np.int64)
+            inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            given = kf.depth[v[inside], u[inside]]
+            has = given > 0
+            us.append(u[inside][has])
+            vs.append(v[inside][has])
+            ratios.append(np.log(z[inside][has] / given[has]))
+        if not us or sum(len(r) for r in ratios) < 10:
+            return (kf.depth / np.float32(kf.scale)).astype(np.float32)
+        u, v, log_ratio = np.concatenate(us), np.concatenate(vs), np.concatenate(ratios)
         rows, cols = -(-H // _CORRECTION_CELL), -(-W // _CORRECTION_CELL)
-        cell = (kf.v[ok].astype(int) // _CORRECTION_CELL) * cols + kf.u[ok].astype(int) // _CORRECTION_CELL
+        cell = (v // _CORRECTION_CELL) * cols + u // _CORRECTION_CELL
         total = np.bincount(cell, weights=log_ratio, minlength=rows * cols)
         count = np.bincount(cell, minlength=rows * cols)
         grid = np.where(count > 0, total / np.maximum(count, 1), np.median(log_ratio)).reshape(rows, cols)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import open3d as o3d
 import pytest
 
 from tests.conftest import shared_path
@@ -14,10 +15,12 @@ from vo.cli import synth as synth_cli
 from vo.data.images import to_gray
 from vo.data.kitti import KittiOdometrySequence, KittiRawDrive
 from vo.data.synth import BASELINE_M, ensure_sequence, raw_drive_dir, sequence_trajectory, synth_intrinsics
-from vo.data.synth.writer import RAW_DATE, is_complete, make_params
+from vo.data.synth import materials as mat
+from vo.data.synth.world import CAMERA_HEIGHT_M, ROAD_HALF_WIDTH_M, Mesh, World, build_world
+from vo.data.synth.writer import RAW_DATE, is_complete, make_params, sequence_world
 from vo.errors import DataError, TrajectoryFileError
 from vo.geometry import project, relative_pose, se3_exp, se3_inverse, transform_points, unproject
-from vo.trajectory_io import read_kitti
+from vo.trajectory_io import read_kitti, write_kitti
 
 #: Median absolute grey-level difference (0..255) allowed between frame t and frame t+1 (or the
 #: right image) warped into t with the ground truth, on pixels visible in both. Seen at 416x128
@@ -275,3 +278,98 @@ def test_exposure_changes_and_moving_object_are_off_by_default(tmp_path: Path) -
     assert min(moved) > 0.001, "the moving car shows up in the depth"
     ratios = [b[i].image.mean() / a[i].image.mean() for i in range(3)]
     assert np.ptp(ratios) > 0.005, "the exposure changes over time"
+
+
+_DOWN = np.array([0.0, 1.0, 0.0])
+_CAR_MATERIALS = (mat.PAINT, mat.GLASS, mat.RUBBER)
+
+
+def _cast(mesh: Mesh, keep: np.ndarray, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distance, triangle id of ``mesh``) of the first hit of each ray on the triangles where ``keep``."""
+    scene = o3d.t.geometry.RaycastingScene()
+    ids = np.flatnonzero(keep)
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles[ids].astype(np.uint32)))
+    hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([origins, dirs], axis=1).astype(np.float32)))
+    t, prim = hit["t_hit"].numpy(), hit["primitive_ids"].numpy().astype(np.int64)
+    return t, np.where(np.isfinite(t), ids[np.minimum(prim, len(ids) - 1)], -1)
+
+
+def _ground_below(world: World, T: np.ndarray) -> np.ndarray:
+    """Distance from every camera straight down to the ground of the view its frame sees (inf: none)."""
+    gap = np.full(len(T), np.inf)
+    views = np.array([world.view_index(i) for i in range(len(T))])
+    for view in np.unique(views):
+        mesh, frames = world.static_view(int(view)), np.flatnonzero(views == view)
+        t, tri = _cast(mesh, np.ones(len(mesh.material), bool), T[frames, :3, 3], np.tile(_DOWN, (len(frames), 1)))
+        gap[frames] = np.where(mesh.material[tri] == mat.GROUND, t, -np.inf)
+    return gap
+
+
+#: Pieces of KITTI ground truth whose height changes most relative to their first camera (the
+#: world's frame: a constant slope the first camera already pitches along would not count), 80
+#: frames each: 09 frames 240-319 climb 9.3 m over 95 m, 10 frames 705-784 climb 7.0 m over 73 m.
+_HILLS = (("09", 240), ("10", 705))
+
+
+@pytest.mark.parametrize(("seq", "start"), _HILLS)
+def test_world_along_a_real_climb(tmp_path: Path, seq: str, start: int) -> None:
+    """Along a climbing piece of a KITTI trajectory: ground 1.65 m below every camera, structure in
+    every view, nothing within the road's half width of the path (parked cars stay off the lanes).
+    """
+    T_gt = read_kitti(shared_path("kitti_gt_poses", f"{seq}.txt")).T_world_cam[start : start + 80]
+    poses = tmp_path / "piece.txt"
+    write_kitti(poses, T_gt)
+    T, world = sequence_world(make_params(f"9{seq}", frames=len(T_gt), poses=poses, width=104, height=32))
+    assert np.ptp(T[:, 1, 3]) > 6.5, "the piece climbs"
+    gap = _ground_below(world, T)
+    np.testing.assert_allclose(gap, CAMERA_HEIGHT_M, atol=0.03, err_msg="the ground follows the camera's height")
+    mesh = world.static_view(0)
+    assert world.n_views == 1
+    objects = mesh.material != mat.GROUND
+    # Structure: a 104 x 32 view of every frame; pixels that see an object within 100 m.
+    K = synth_intrinsics(104, 32)
+    u, v = np.meshgrid(np.arange(104.0), np.arange(32.0))
+    dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1).reshape(-1, 3)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    world_dirs = np.einsum("nij,pj->npi", T[:, :3, :3], dirs).reshape(-1, 3)
+    origins = np.repeat(T[:, :3, 3], len(dirs), axis=0)
+    t, tri = _cast(mesh, np.ones(len(objects), bool), origins, world_dirs)
+    structure = ((tri >= 0) & objects[tri] & (t < 100.0)).reshape(len(T), -1).mean(axis=1)
+    assert structure.min() > 0.15, f"frame {int(np.argmin(structure))} sees {structure.min():.0%} structure"
+    # Clearance: rays across the road from its centre line, at heights a car fills.
+    fwd = T[:, :3, 2] * [1.0, 0.0, 1.0]
+    fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
+    right = np.stack([fwd[:, 2], np.zeros(len(T)), -fwd[:, 0]], axis=1)
+    road = T[:, :3, 3] + CAMERA_HEIGHT_M * _DOWN
+    for h in (0.3, 1.0, 2.0):
+        for side in (-1.0, 1.0):
+            t, tri = _cast(mesh, objects, road - h * _DOWN, side * right)
+            car = np.isin(mesh.material[tri], _CAR_MATERIALS) & (tri >= 0)
+            assert t[~car].min() > ROAD_HALF_WIDTH_M, f"an object {t[~car].min():.2f} m from the path"
+            assert t[car].min(initial=np.inf) > 2.8, "a parked car in the lane"
+    for offset in (0.0, BASELINE_M):  # straight ahead of both cameras
+        t, _ = _cast(mesh, objects, T[:, :3, 3] + offset * T[:, :3, 0], T[:, :3, 2])
+        assert t.min() > 5.0, f"an object {t.min():.1f} m ahead of a camera"
+
+
+def test_ground_follows_each_pass_where_the_path_comes_back() -> None:
+    """A lap that ends 3 m above where it started, over the same road: each pass sees its own ground.
+
+    Real trajectories come back to a street at another height (KITTI 09 closes its loop 3.2 m off,
+    08 crosses itself up to 6.5 m off); one static ground cannot follow both passes, so frames of
+    each pass see a view whose ground follows that pass.
+    """
+    n, radius = 480, 400.0 / (2 * np.pi)  # 1 m a frame round a 400 m circle, then 80 m of it again
+    angle = np.arange(n) / radius
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 3], T[:, 2, 3] = radius * (1 - np.cos(angle)), radius * np.sin(angle)
+    T[:, 1, 3] = -3.0 * np.arange(n) / 400.0  # y is down: it climbs 3 m a lap
+    c, s_ = np.cos(angle), np.sin(angle)
+    T[:, 0, 0], T[:, 0, 2], T[:, 2, 0], T[:, 2, 2] = c, s_, -s_, c  # heading along the circle
+    world = build_world(T, np.random.default_rng(3))
+    assert world.n_views > 1
+    gap = _ground_below(world, T)
+    np.testing.assert_allclose(gap, CAMERA_HEIGHT_M, atol=0.03, err_msg="the ground follows both passes")
+    last = n - 1  # on the second pass, 3 m above frame 79
+    assert world.view_index(79) != world.view_index(last)
+    assert world.view_index(T_world_cam=T[last]) == world.view_index(last), "a pose without its frame finds its pass"

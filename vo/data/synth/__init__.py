@@ -13,6 +13,7 @@ from vo.data.synth.writer import (
     ensure_sequence,
     raw_drive_dir,
     sequence_trajectory,
+    sequence_world,
     synth_intrinsics,
     write_sequence,
 )
@@ -29,6 +30,7 @@ __all__ = [
     "ensure_sequence",
     "raw_drive_dir",
     "sequence_trajectory",
+    "sequence_world",
     "synth_intrinsics",
     "write_sequence",
 ]

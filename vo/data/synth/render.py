@@ -49,21 +49,19 @@ def _scene(mesh: Mesh, keep: np.ndarray | None = None) -> o3d.t.geometry.Raycast
 class Renderer:
     """Renders stereo frames of a :class:`World` for pinhole intrinsics ``K`` at ``width x height``.
 
-    The right camera sits ``baseline`` metres along the left camera's +x axis (KITTI).
+    The right camera sits ``baseline`` metres along the left camera's +x axis (KITTI). Where the
+    world's path comes back near itself, frames see different views of its static geometry
+    (:class:`vo.data.synth.world.Relief`): :meth:`render` takes the frame's index to pick its view
+    and keeps the scenes of the last view it used.
     """
 
     def __init__(self, world: World, K: np.ndarray, width: int, height: int, baseline: float = 0.54) -> None:
         self.world = world
         self.K = np.asarray(K, np.float64)
         self.width, self.height, self.baseline = width, height, baseline
-        self.static_scene = _scene(world.static)
-        # Sun rays rise at ~53 degrees: a ray leaving the ground or an object can only be blocked by
-        # ground that climbs faster than it, so ground triangles under 45 degrees (all but the rare
-        # step where a path passes over itself) are left out of the shadow scene: same answers, cheaper.
-        casters = (world.static.material != mat.GROUND) | (np.abs(world.static.normals[:, 1]) < np.cos(np.radians(45.0)))
-        self.shadow_scene = _scene(world.static, casters) if casters.any() else None
+        self.view = -1
+        self._use_view(0)
         self.mover_scene = None if world.mover is None else _scene(world.mover)
-        self._static_table = _pack(world.static)
         self._mover_table = None if world.mover is None else _pack(world.mover)
         u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
         self.dirs_cam = np.stack(
@@ -75,11 +73,30 @@ class Renderer:
         self.textures = self.atlas.textures
         self._light = mat.LIGHT_DIR.astype(np.float32)
 
-    def render(self, T_world_cam: np.ndarray, *, T_world_mover: np.ndarray | None = None, gain: float = 1.0) -> RenderedFrame:
+    def _use_view(self, view: int) -> None:
+        """Build the ray-casting scenes of one view of the static geometry (unless it is the current one)."""
+        if view == self.view:
+            return
+        mesh = self.world.static_view(view)
+        self.static_mesh = mesh
+        self.static_scene = _scene(mesh)
+        # Sun rays rise at ~53 degrees: a ray leaving the ground or an object can only be blocked by
+        # ground that climbs faster than it, so ground triangles under 45 degrees (all but the rare
+        # step where a path passes over itself) are left out of the shadow scene: same answers, cheaper.
+        casters = (mesh.material != mat.GROUND) | (np.abs(mesh.normals[:, 1]) < np.cos(np.radians(45.0)))
+        self.shadow_scene = _scene(mesh, casters) if casters.any() else None
+        self._static_table = _pack(mesh)
+        self.view = view
+
+    def render(self, T_world_cam: np.ndarray, *, frame: int | None = None, T_world_mover: np.ndarray | None = None,
+               gain: float = 1.0) -> RenderedFrame:
         """Render the left (camera 2) and right (camera 3) views of a left-camera pose.
 
+        ``frame`` (the pose's index in the trajectory the world was laid along) picks the view of
+        the static geometry; without it, the view of the nearest camera of that trajectory is used.
         ``T_world_mover`` places the world's moving object (if any); ``gain`` scales the exposure.
         """
+        self._use_view(self.world.view_index(frame, T_world_cam))
         R, c = T_world_cam[:3, :3], T_world_cam[:3, 3]
         n = len(self.dirs_cam)
         dirs_one = self.dirs_cam @ R.T
@@ -106,13 +123,13 @@ class Renderer:
         points = rays[:, :3] + dirs * t_hit[:, None]
         mover_hits = None if on_mover is None else np.flatnonzero(on_mover)
         if mover_hits is None or len(mover_hits) == 0:
-            normals, albedo = self._surface(self._static_table, self.world.static.material, points, dirs, t_hit,
+            normals, albedo = self._surface(self._static_table, self.static_mesh.material, points, dirs, t_hit,
                                             prim_hit, self.dir_norm)
         else:
             normals = np.empty((2 * n, 3), np.float32)
             albedo = np.empty((2 * n, 3), np.float32)
             sel = np.flatnonzero(~on_mover)
-            normals[sel], albedo[sel] = self._surface(self._static_table, self.world.static.material, points[sel],
+            normals[sel], albedo[sel] = self._surface(self._static_table, self.static_mesh.material, points[sel],
                                                       dirs[sel], t_hit[sel], prim_hit[sel], self.dir_norm[sel])
             sel = mover_hits
             T_mover_world = np.linalg.inv(T_world_mover).astype(np.float32)

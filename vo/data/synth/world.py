@@ -6,6 +6,13 @@ re-basing), so the ground lies at larger y than the camera and the sun has negat
 Every triangle carries a material id (:mod:`vo.data.synth.materials`), an RGB tint and an affine
 map ``uv = A[:, :3] @ p + A[:, 3]`` from the 3D surface point to texture coordinates in metres,
 so colour is a function of the surface point only.
+
+A world laid along a real trajectory (KITTI 00-10, whole) meets three things a made-up drive does
+not: the path comes back to places it passed at another height (ground-truth heights drift by
+metres over a loop), it turns tight street corners, and its height sometimes jumps while the car
+stands. The layout (roads and objects in x, z) is one for the whole path; where passes meet,
+each frame sees the heights of its own pass (:class:`Relief`); corners are built up along their
+outside (:func:`_frontage_scale`); and the road is never steeper than ``_MAX_GRADE``.
 """
 
 from __future__ import annotations
@@ -31,7 +38,23 @@ EDGE_LINE_M = (3.3, 3.45)
 _GROUND_CELL_M = 2.0
 _MARGIN_M = 70.0
 _LEAD_IN_M, _LEAD_OUT_M = 40.0, 150.0  # road laid before the first and after the last pose
+#: Where the path comes back near itself (a loop, a street driven again), the two passes rarely
+#: lie at one height (real trajectories drift by metres), and one ground cannot follow both. The
+#: path is cut into pieces of ``_CHUNK_M``; pieces more than ``_SAME_PASS_CHUNKS`` apart along the
+#: path whose samples come within ``_CONFLICT_M`` of each other are different passes, and only one
+#: of them shapes the ground that a frame sees (see :class:`Relief`).
+_CHUNK_M = 50.0
+_SAME_PASS_CHUNKS = 6
+_CONFLICT_M = 110.0
+_CONFLICT_STEP = 20  # dense samples (5 m) between those compared when finding passes
 _DOWN = np.array([0.0, 1.0, 0.0])
+#: The road is never steeper than this (14 degrees; real KITTI streets stay under 0.14): where a
+#: trajectory climbs or drops faster (its ground truth's height drifting while the car stands or
+#: crawls, as at the start of KITTI 08), the road stays below and the camera rises above it.
+_MAX_GRADE = 0.25
+#: Bends tighter than this are street corners, built up along their outside (the default drive's
+#: turns, 14-30 m, are not).
+_CORNER_RADIUS_M = 12.0
 
 
 @dataclass(frozen=True)
@@ -67,22 +90,129 @@ class PathMap:
 
 
 @dataclass(frozen=True)
+class Relief:
+    """The heights of a world whose path comes back near itself, as seen from every frame.
+
+    The layout (roads, objects, in x and z) is the same for every frame; the heights are not. Each
+    frame sees a *view*: the pieces of the path (chunks of ``_CHUNK_M``) that shape the ground, chosen
+    outward from the frame's own piece along the path, leaving out any piece of another pass that
+    comes within ``_CONFLICT_M`` of one already chosen. Ground vertices take the height of the
+    nearest chosen path sample; every object is moved up or down by the difference between that
+    ground and the ground of its own street (the view of the piece it was laid along) at its anchor,
+    so it stands on the ground seen. Frames of one piece share a view, and a view changes only
+    where the path is far (half a pass's distance along it) from the pieces whose heights change.
+
+    Attributes:
+        base: the world with every path sample shaping the ground (what a path that never comes
+            back near itself gives); views differ from it in heights only.
+        frame_view: (N,) the view of every pose of the layout trajectory.
+        cameras: (N, 3) camera centres, to find the view of a pose given without its frame.
+        hidden: per view, the chunks that do not shape its ground.
+        sample_xz, sample_y, sample_chunk: the dense path samples (M, 2), (M,), (M,).
+        lattice: indices (G,) of the ground vertices used (the ground's vertices come first in
+            ``base``), and lattice_xz (G, 2) their x, z in float64.
+        n_ground_triangles: the first triangles of ``base`` are the ground's.
+        vertex_object, triangle_object: object of every non-ground vertex and triangle.
+        anchor_xz, anchor_y: every object's anchor and the height of its own street's ground there.
+    """
+
+    base: Mesh
+    frame_view: np.ndarray
+    cameras: np.ndarray
+    hidden: tuple[np.ndarray, ...]
+    sample_xz: np.ndarray
+    sample_y: np.ndarray
+    sample_chunk: np.ndarray
+    lattice: np.ndarray
+    lattice_xz: np.ndarray
+    n_ground_triangles: int
+    vertex_object: np.ndarray
+    triangle_object: np.ndarray
+    anchor_xz: np.ndarray
+    anchor_y: np.ndarray
+
+    def mesh(self, view: int) -> Mesh:
+        """The static geometry of one view: ``base`` with the ground and the objects moved in height."""
+        visible = ~np.isin(self.sample_chunk, self.hidden[view])
+        xz, y = self.sample_xz[visible], self.sample_y[visible]
+        tree = cKDTree(xz)
+        ground_y = y[self._nearest(tree, self.lattice_xz)]
+        offset = y[self._nearest(tree, self.anchor_xz)] - self.anchor_y
+        n_ground, tg = len(self.base.vertices) - len(self.vertex_object), self.n_ground_triangles
+        ground = self.base.vertices[:n_ground].astype(np.float64)
+        ground[self.lattice, 1] = ground_y
+        t = self.base.triangles[:tg]
+        n = np.cross(ground[t[:, 1]] - ground[t[:, 0]], ground[t[:, 2]] - ground[t[:, 0]])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        vertices = self.base.vertices.copy()
+        vertices[self.lattice, 1] = ground_y
+        vertices[n_ground:, 1] += offset[self.vertex_object].astype(np.float32)
+        normals = self.base.normals.copy()
+        normals[:tg] = n
+        uv = self.base.uv_affine.copy()  # texture coordinates move with the objects
+        uv[tg:, :, 3] -= uv[tg:, :, 1] * offset[self.triangle_object, None].astype(np.float32)
+        return Mesh(vertices, self.base.triangles, normals, self.base.material, uv, self.base.tint)
+
+    @staticmethod
+    def _nearest(tree: cKDTree, points: np.ndarray) -> np.ndarray:
+        """Index of the nearest tree point to every point (a bounded query first: mostly near ones)."""
+        dist, idx = _nearest_sample(tree, points, 2 * _CONFLICT_M + _MARGIN_M)
+        far = np.flatnonzero(~np.isfinite(dist))
+        if len(far):
+            idx[far] = tree.query(points[far])[1]
+        return idx
+
+
+@dataclass(frozen=True)
 class World:
     """Static geometry, the path map for road markings, and an optional moving object.
 
-    ``T_world_mover`` (N, 4, 4) places ``mover`` (a mesh in its own frame) at every frame.
+    ``T_world_mover`` (N, 4, 4) places ``mover`` (a mesh in its own frame) at every frame. Where
+    the path comes back near itself, ``relief`` gives the heights every frame sees (its view);
+    ``static`` is then the first frame's view, and :meth:`static_view` gives the others.
     """
 
     static: Mesh
     path_map: PathMap
     mover: Mesh | None = None
     T_world_mover: np.ndarray | None = None
+    relief: Relief | None = None
+
+    @property
+    def n_views(self) -> int:
+        """How many different views of the static geometry the frames see (1: one static world)."""
+        return 1 if self.relief is None else len(self.relief.hidden)
+
+    def view_index(self, frame: int | None = None, T_world_cam: np.ndarray | None = None) -> int:
+        """The view of a frame of the layout trajectory, else of the camera nearest to a pose."""
+        if self.relief is None:
+            return 0
+        if frame is not None:
+            return int(self.relief.frame_view[min(int(frame), len(self.relief.frame_view) - 1)])
+        if T_world_cam is None:
+            return 0
+        nearest = np.argmin(np.linalg.norm(self.relief.cameras - T_world_cam[:3, 3], axis=1))
+        return int(self.relief.frame_view[nearest])
+
+    def static_view(self, view: int) -> Mesh:
+        """The static geometry of a view (:meth:`view_index`); view 0 is ``static``."""
+        return self.static if view == 0 else self.relief.mesh(view)
 
 
 class _MeshBuilder:
+    """Collects triangles part by part; parts added after :meth:`begin_object` belong to that object."""
+
     def __init__(self) -> None:
         self.parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.part_object: list[int] = []
+        self.anchors: list[np.ndarray] = []
+        self.anchor_samples: list[int] = []
         self.n_vertices = 0
+
+    def begin_object(self, anchor: np.ndarray, sample: int) -> None:
+        """Start an object standing on the ground at ``anchor``, laid along path sample ``sample``."""
+        self.anchors.append(np.asarray(anchor, np.float64))
+        self.anchor_samples.append(int(sample))
 
     def add(self, vertices: np.ndarray, triangles: np.ndarray, material: int, tint: np.ndarray,
             u_shift: float, v_base: float, *, centre: np.ndarray | None = None, planar: bool = False) -> None:
@@ -101,6 +231,7 @@ class _MeshBuilder:
         m = np.full(len(t), material, np.int16)
         tints = np.broadcast_to(np.asarray(tint, np.float32), (len(t), 3))
         self.parts.append((v, t + self.n_vertices, n, m, uv, tints))
+        self.part_object.append(len(self.anchors) - 1)
         self.n_vertices += len(v)
 
     def box(self, centre: np.ndarray, R: np.ndarray, half: np.ndarray, material: int, tint: np.ndarray,
@@ -123,6 +254,11 @@ class _MeshBuilder:
         v, t, n, m, uv, tint = (np.concatenate(a) for a in zip(*self.parts, strict=True))
         return Mesh(v.astype(np.float32), t.astype(np.int32), n.astype(np.float32), m, uv.astype(np.float32),
                     tint.astype(np.float32))
+
+    def objects_of(self, column: int) -> np.ndarray:
+        """The object (-1: none) of every vertex (``column`` 0) or triangle (1) of the built mesh."""
+        sizes = [len(part[column]) for part in self.parts]
+        return np.repeat(np.asarray(self.part_object, np.int32), sizes)
 
 
 _BOX_TRIANGLES = np.array(
@@ -227,22 +363,43 @@ def rebase(T_world_cam: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Path:
-    """The driven path on the ground, densely sampled: points (M, 3), unit tangents and right normals."""
+    """The driven path on the ground, densely sampled: points (M, 3), unit tangents and right normals.
+
+    ``s`` (M,) is the arclength of every sample, ``s_cameras`` (N,) that of every camera;
+    ``curvature`` (M,) is the heading's rate (radians per metre, > 0 turning right).
+    """
 
     ground: np.ndarray
     tangent: np.ndarray
     right: np.ndarray
     s: np.ndarray
+    s_cameras: np.ndarray
+    curvature: np.ndarray
 
     def at(self, s: float) -> int:
         return int(np.clip(np.searchsorted(self.s, s), 0, len(self.s) - 1))
 
 
+def _end_grade(centres: np.ndarray, span: float = 10.0) -> float:
+    """Height change (y, down) per horizontal metre over the last ``span`` metres of points (N, 3)."""
+    h = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres[::-1, [0, 2]], axis=0), axis=1))])
+    k = min(int(np.searchsorted(h, span)), len(h) - 1)
+    if h[k] < 1.0:
+        return 0.0
+    return float(np.clip((centres[-1, 1] - centres[-1 - k, 1]) / h[k], -_MAX_GRADE, _MAX_GRADE))
+
+
 def _dense_path(T_world_cam: np.ndarray, step: float = 0.25) -> _Path:
-    """The path under the cameras, extended straight 40 m behind the first and 150 m past the last."""
+    """The path under the cameras, extended straight 40 m behind the first and 150 m past the last.
+
+    The extensions keep the heading of the path's ends, and the one past the last pose its grade,
+    so a road that climbs to the last pose goes on climbing rather than folding flat under the
+    last camera. The one behind stays level: it fixes the arclength of every sample of the path,
+    and the first camera (the world frame) is nearly level on real and default drives.
+    """
     centres = T_world_cam[:, :3, 3] + CAMERA_HEIGHT_M * _DOWN
     forward = T_world_cam[:, :3, 2]
-    ahead = np.array([0.0, 0.0, 0.0])
+    ahead = np.array([0.0, _end_grade(centres), 0.0])
     ahead[[0, 2]] = forward[-1, [0, 2]] / max(float(np.linalg.norm(forward[-1, [0, 2]])), 1e-9)
     behind = np.array([0.0, 0.0, 0.0])
     behind[[0, 2]] = forward[0, [0, 2]] / max(float(np.linalg.norm(forward[0, [0, 2]])), 1e-9)
@@ -252,11 +409,29 @@ def _dense_path(T_world_cam: np.ndarray, step: float = 0.25) -> _Path:
     s = np.concatenate([[0.0], np.cumsum(seg)])
     s_dense = np.arange(max(int(s[-1] / step), 1) + 1) * step  # fixed spacing: a longer path keeps the prefix
     ground = np.stack([np.interp(s_dense, s, centres[:, k]) for k in range(3)], axis=1)
+    ground[:, 1] = limit_grade(ground)
     fwd = np.stack([np.interp(s_dense, s, forward[:, k]) for k in range(3)], axis=1)
     fwd[:, 1] = 0.0
     fwd /= np.maximum(np.linalg.norm(fwd, axis=1, keepdims=True), 1e-9)
     right = np.stack([fwd[:, 2], np.zeros(len(s_dense)), -fwd[:, 0]], axis=1)
-    return _Path(ground, fwd, right, s_dense)
+    heading = np.unwrap(np.arctan2(fwd[:, 0], fwd[:, 2]))
+    curvature = gaussian_filter1d(np.gradient(heading, step), 2.0 / step)  # s_dense has 2 samples or more
+    return _Path(ground, fwd, right, s_dense, s[1:-1], curvature)
+
+
+def limit_grade(ground: np.ndarray) -> np.ndarray:
+    """Heights (y, down) of a road under points (M, 3) that is never steeper than ``_MAX_GRADE``.
+
+    The lowest such road that is nowhere above the points: y_road(i) = max_j (y_j - g |h_i - h_j|)
+    over the horizontal arclength h, computed as a running maximum in each direction. Heights it
+    does not change are returned exactly.
+    """
+    h = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ground[:, [0, 2]], axis=0), axis=1))])
+    y, g = ground[:, 1], _MAX_GRADE
+    ahead = np.maximum.accumulate(y + g * h) - g * h
+    behind = (np.maximum.accumulate((y - g * h)[::-1]) + g * h[::-1])[::-1]
+    road = np.maximum(ahead, behind)
+    return np.where(road > y + 1e-9, road, y)
 
 
 def _path_map(path: _Path) -> PathMap:
@@ -288,8 +463,21 @@ def lookup_distance(path_map: PathMap, x: np.ndarray, z: np.ndarray) -> np.ndarr
     return out.reshape(-1)[:n]
 
 
-def _ground_mesh(path: _Path, b: _MeshBuilder) -> None:
-    """A height field following the path's height, within the margin of the path."""
+def _nearest_sample(tree: cKDTree, points: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """(distance, index) of the nearest tree point to every point; inf and len(tree) beyond ``bound``.
+
+    The bound keeps queries fast where most points are far from a thin path (a long diagonal road).
+    """
+    return tree.query(points, distance_upper_bound=bound)
+
+
+def _ground_mesh(path: _Path, b: _MeshBuilder) -> np.ndarray:
+    """A height field following the path's height, within the margin of the path.
+
+    Every vertex used takes the height of the nearest path sample. Returns the indices of the
+    vertices used (the ground's are the first ones of the builder), for :class:`Relief` to give
+    them other heights.
+    """
     xz = path.ground[:, [0, 2]]
     lo = xz.min(axis=0) - _MARGIN_M
     hi = xz.max(axis=0) + _MARGIN_M
@@ -297,8 +485,9 @@ def _ground_mesh(path: _Path, b: _MeshBuilder) -> None:
     gx = np.arange(lo[0], hi[0] + _GROUND_CELL_M, _GROUND_CELL_M)
     gz = np.arange(lo[1], hi[1] + _GROUND_CELL_M, _GROUND_CELL_M)
     X, Z = np.meshgrid(gx, gz)
-    dist, nearest = cKDTree(xz).query(np.stack([X.ravel(), Z.ravel()], axis=1))
-    Y = path.ground[nearest, 1].reshape(X.shape)
+    dist, nearest = _nearest_sample(cKDTree(xz), np.stack([X.ravel(), Z.ravel()], axis=1),
+                                    _MARGIN_M + 2 * _GROUND_CELL_M)
+    Y = path.ground[np.minimum(nearest, len(xz) - 1), 1].reshape(X.shape)  # beyond the bound: vertices unused
     near = (dist < _MARGIN_M).reshape(X.shape)
     idx = np.arange(X.size).reshape(X.shape)
     a, bb, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
@@ -306,17 +495,25 @@ def _ground_mesh(path: _Path, b: _MeshBuilder) -> None:
     tris = np.concatenate([np.stack([a, c, bb], -1).reshape(-1, 3)[keep], np.stack([bb, c, d], -1).reshape(-1, 3)[keep]])
     vertices = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
     b.add(vertices, tris, mat.GROUND, np.ones(3), 0.0, 0.0, planar=True)
+    return np.unique(tris)
 
 
 class _Placer:
-    """Keeps objects off the road and off each other, using the path map's raster."""
+    """Keeps objects off the road and off each other, using the path map's raster.
 
-    def __init__(self, path_map: PathMap) -> None:
+    Every object it lets in starts a new object in the mesh builder, anchored at the ground point
+    it was placed at and the path sample it was laid along (see :class:`Relief`).
+    """
+
+    def __init__(self, path: _Path, path_map: PathMap, builder: _MeshBuilder) -> None:
+        self.path = path
         self.map = path_map
+        self.builder = builder
         self.occupied = np.zeros(path_map.distance.shape, np.uint8)
 
-    def try_place(self, centre: np.ndarray, axis_u: np.ndarray, half_u: float, half_w: float, min_road: float) -> bool:
-        """Reserve an oriented rectangle (centre, unit horizontal axis, half sizes) if it is free."""
+    def try_place(self, i: int, centre: np.ndarray, half_u: float, half_w: float, min_road: float) -> bool:
+        """Reserve a rectangle (centre, half sizes along and across path sample ``i``) if it is free."""
+        axis_u = self.path.tangent[i]
         axis_w = np.array([axis_u[2], 0.0, -axis_u[0]])
         corners = [centre + su * half_u * axis_u + sw * half_w * axis_w for su in (-1, 1) for sw in (-1, 1)]
         ring = np.array([corners[0], corners[1], corners[3], corners[2]])[:, [0, 2]]
@@ -333,6 +530,7 @@ class _Placer:
         if self.occupied[window][mask].any() or (self.map.distance[window][mask] < min_road).any():
             return False
         self.occupied[window][mask] = 1
+        self.builder.begin_object(centre, i)
         return True
 
 
@@ -355,6 +553,20 @@ _CAR_COLOURS = np.array([[0.8, 0.1, 0.08], [0.1, 0.2, 0.6], [0.9, 0.9, 0.9], [0.
                          [0.5, 0.5, 0.52], [0.1, 0.4, 0.2], [0.85, 0.7, 0.2], [0.35, 0.2, 0.1]])
 
 
+def _frontage_scale(path: _Path, i: int, side: float, offset: float) -> float:
+    """Length of a line ``offset`` metres to one side of the path per metre of path, near sample i.
+
+    Above 1 on the outside of a bend, below on the inside: buildings laid along a street corner
+    advance along the path by their frontage divided by it, so the outside of a corner is built up
+    as densely as a straight street instead of fanning out into a gap that fills the view while
+    the car turns. Only corners tighter than ``_CORNER_RADIUS_M`` (real streets' junctions; the
+    default drive's turns are wider and laid out as before) count.
+    """
+    if abs(path.curvature[i]) * _CORNER_RADIUS_M <= 1.0:
+        return 1.0
+    return float(np.clip(1.0 - side * path.curvature[i] * offset, 0.3, 3.0))
+
+
 def _frame_at(path: _Path, i: int) -> np.ndarray:
     """World rotation whose columns are (right, down, forward) of the path at sample i."""
     return np.stack([path.right[i], _DOWN, path.tangent[i]], axis=1)
@@ -374,23 +586,24 @@ def _street(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.random.Genera
         s = rng.uniform(-10.0, 5.0)
         while s < length + 20.0:
             if rng.random() < 0.25:  # an open area: grass, trees, a wall or hedge, a distant block
-                gap = rng.uniform(12.0, 35.0)
+                gap = rng.uniform(12.0, 35.0) / _frontage_scale(path, path.at(s), side, PAVEMENT_END_M)
                 _open_area(path, placer, b, rng, side, s, gap)
                 s += gap
                 continue
             width, depth = rng.uniform(8.0, 24.0), rng.uniform(8.0, 16.0)
             setback = rng.uniform(PAVEMENT_END_M + 0.2, 11.0)
-            i = path.at(s + width / 2)
+            scale = _frontage_scale(path, path.at(s), side, setback)
+            i = path.at(s + width / 2 / scale)
             R = _frame_at(path, i)
             height = rng.uniform(5.0, 22.0)
             base = path.ground[i] + side * path.right[i] * (setback + depth / 2)
             centre = base + up * (height / 2 - 1.0)
-            if placer.try_place(base, path.tangent[i], width / 2, depth / 2, PAVEMENT_END_M):
+            if placer.try_place(i, base, width / 2, depth / 2, PAVEMENT_END_M):
                 material = int(rng.choice(mat.FACADES))
                 tint = rng.uniform(0.8, 1.15, 3) * rng.uniform(0.85, 1.1)
                 b.box(centre, R, np.array([depth / 2, height / 2, width / 2]), material, tint,
                       rng.uniform(0, 12), v_base=float(path.ground[i][1]))
-            s += width + rng.uniform(0.0, 3.0)
+            s += (width + rng.uniform(0.0, 3.0)) / scale
         _street_furniture(path, placer, b, furniture_rng, side)
 
 
@@ -410,7 +623,7 @@ def _open_area(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.random.Gen
     for _ in range(int(rng.integers(1, 5))):
         i = path.at(s0 + rng.uniform(0, gap))
         pos = path.ground[i] + side * path.right[i] * rng.uniform(PAVEMENT_END_M + 1.5, 25.0)
-        if placer.try_place(pos, path.tangent[i], 1.0, 1.0, PAVEMENT_END_M + 0.5):
+        if placer.try_place(i, pos, 1.0, 1.0, PAVEMENT_END_M + 0.5):
             _tree(b, pos, rng)
     i = path.at(s0 + gap / 2)
     R = _frame_at(path, i)
@@ -418,14 +631,14 @@ def _open_area(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.random.Gen
         length, height = rng.uniform(4.0, gap * 0.8 + 4.0), rng.uniform(0.8, 2.0)
         hedge = rng.random() < 0.4
         pos = path.ground[i] + side * path.right[i] * (PAVEMENT_END_M + 0.6)
-        if placer.try_place(pos, path.tangent[i], length / 2, 0.35, PAVEMENT_END_M):
+        if placer.try_place(i, pos, length / 2, 0.35, PAVEMENT_END_M):
             b.box(pos + up * (height / 2 - 0.2), R, np.array([0.3, height / 2 + 0.2, length / 2]),
                   mat.FOLIAGE if hedge else mat.CONCRETE, rng.uniform(0.8, 1.15, 3), rng.uniform(0, 8),
                   v_base=float(pos[1]))
     if rng.random() < 0.7:  # a block further back: depth variety in the open area
         width, depth, height = rng.uniform(10, 30), rng.uniform(8, 20), rng.uniform(6, 30)
         pos = path.ground[i] + side * path.right[i] * rng.uniform(22.0, 45.0)
-        if placer.try_place(pos, path.tangent[i], width / 2, depth / 2, PAVEMENT_END_M + 8.0):
+        if placer.try_place(i, pos, width / 2, depth / 2, PAVEMENT_END_M + 8.0):
             b.box(pos + up * (height / 2 - 1.0), R, np.array([depth / 2, height / 2, width / 2]),
                   int(rng.choice(mat.FACADES)), rng.uniform(0.75, 1.15, 3), rng.uniform(0, 12), v_base=float(pos[1]))
 
@@ -439,7 +652,7 @@ def _street_furniture(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.ran
     while s < length:  # poles (street lights, signs)
         i = path.at(s)
         pos = path.ground[i] + side * path.right[i] * 5.6
-        if placer.try_place(pos, path.tangent[i], 0.2, 0.2, 5.2):
+        if placer.try_place(i, pos, 0.2, 0.2, 5.2):
             height = rng.uniform(3.5, 7.5)
             b.box(pos + up * (height / 2 - 0.2), _frame_at(path, i), np.array([0.08, height / 2 + 0.2, 0.08]),
                   mat.METAL, rng.uniform(0.7, 1.2) * np.ones(3), rng.uniform(0, 2))
@@ -451,7 +664,7 @@ def _street_furniture(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.ran
     while s < length:  # pavement trees
         i = path.at(s)
         pos = path.ground[i] + side * path.right[i] * 6.6
-        if placer.try_place(pos, path.tangent[i], 0.3, 0.3, 6.0):
+        if placer.try_place(i, pos, 0.3, 0.3, 6.0):
             _tree(b, pos, rng)
         s += rng.uniform(8.0, 30.0)
     rng = car_rng
@@ -459,7 +672,7 @@ def _street_furniture(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.ran
     while s < length:  # parked cars, in rows with gaps
         i = path.at(s)
         pos = path.ground[i] + side * path.right[i] * rng.uniform(3.9, 4.1)
-        if rng.random() < 0.55 and placer.try_place(pos, path.tangent[i], 2.5, 1.0, 2.9):
+        if rng.random() < 0.55 and placer.try_place(i, pos, 2.5, 1.0, 2.9):
             colour = _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))] * rng.uniform(0.85, 1.1)
             _car(b, pos, _yaw_jitter(_frame_at(path, i), rng), rng, colour)
         s += rng.uniform(5.2, 9.0)
@@ -469,7 +682,7 @@ def _street_furniture(path: _Path, placer: _Placer, b: _MeshBuilder, rng: np.ran
         i = path.at(s)
         pos = path.ground[i] + side * path.right[i] * rng.uniform(6.4, 7.0)
         half = np.array([rng.uniform(0.3, 0.8), rng.uniform(0.5, 1.3), rng.uniform(0.3, 2.0)])
-        if placer.try_place(pos, path.tangent[i], half[2], half[0], 5.5):
+        if placer.try_place(i, pos, half[2], half[0], 5.5):
             b.box(pos + up * (half[1] - 0.1), _frame_at(path, i), half + [0, 0.1, 0],
                   int(rng.choice([mat.PANELS, mat.METAL, mat.CONCRETE])), rng.uniform(0.6, 1.2, 3), rng.uniform(0, 8),
                   v_base=float(pos[1]))
@@ -496,21 +709,98 @@ def _mover(path: _Path, T_world_cam: np.ndarray, rng: np.random.Generator) -> tu
     return b.build(), T
 
 
+def _conflicts(path: _Path, chunk: np.ndarray, n_chunks: int) -> np.ndarray:
+    """(C, C) bool: pieces of the path far apart along it whose samples come within ``_CONFLICT_M``."""
+    idx = np.arange(0, len(path.s), _CONFLICT_STEP)
+    pairs = cKDTree(path.ground[idx][:, [0, 2]]).query_pairs(_CONFLICT_M, output_type="ndarray")
+    a, b = chunk[idx][pairs[:, 0]], chunk[idx][pairs[:, 1]]
+    far = np.abs(a - b) > _SAME_PASS_CHUNKS
+    conflict = np.zeros((n_chunks, n_chunks), bool)
+    conflict[a[far], b[far]] = True
+    conflict[b[far], a[far]] = True
+    return conflict
+
+
+def _hidden_chunks(conflict: np.ndarray, k: int) -> np.ndarray:
+    """The chunks left out of the ground seen from chunk ``k``.
+
+    Chunks are taken outward from ``k`` along the path (the earlier one first at equal distance),
+    each unless it conflicts with one already taken: the nearer pass along the path wins.
+    """
+    n = len(conflict)
+    visible = np.zeros(n, bool)
+    for j in sorted(range(n), key=lambda j: (abs(j - k), j)):
+        if not (conflict[j] & visible).any():
+            visible[j] = True
+    return np.flatnonzero(~visible)
+
+
+def _frame_views(path: _Path, hidden_of: list[np.ndarray]) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """The view of every camera (numbered in order of first use: the first camera's is 0) and the
+    hidden chunks of every view."""
+    keys: dict[tuple[int, ...], int] = {}
+    hidden: list[np.ndarray] = []
+    frame_view = np.empty(len(path.s_cameras), np.int32)
+    for i, k in enumerate(np.minimum((path.s_cameras // _CHUNK_M).astype(np.int64), len(hidden_of) - 1)):
+        key = tuple(hidden_of[k])
+        if key not in keys:
+            keys[key] = len(hidden)
+            hidden.append(hidden_of[k])
+        frame_view[i] = keys[key]
+    return frame_view, tuple(hidden)
+
+
+def _own_ground(path: _Path, chunk: np.ndarray, hidden_of: list[np.ndarray], b: _MeshBuilder) -> np.ndarray:
+    """Height of the ground under every object's anchor as seen from the chunk it was laid along."""
+    anchors = np.array(b.anchors).reshape(-1, 3)[:, [0, 2]]
+    anchor_chunk = chunk[np.array(b.anchor_samples, np.int64)]
+    ids: dict[tuple[int, ...], int] = {}
+    anchor_view = np.array([ids.setdefault(tuple(h), len(ids)) for h in hidden_of], np.int64)[anchor_chunk]
+    heights = np.empty(len(anchors))
+    for view in np.unique(anchor_view):
+        mine = np.flatnonzero(anchor_view == view)
+        visible = ~np.isin(chunk, hidden_of[anchor_chunk[mine[0]]])
+        heights[mine] = path.ground[visible, 1][cKDTree(path.ground[visible][:, [0, 2]]).query(anchors[mine])[1]]
+    return heights
+
+
+def _relief(path: _Path, lattice: np.ndarray, b: _MeshBuilder, base: Mesh, cameras: np.ndarray) -> Relief | None:
+    """The views of a world whose path comes back near itself; None if it never does."""
+    chunk = (path.s // _CHUNK_M).astype(np.int32)
+    conflict = _conflicts(path, chunk, int(chunk[-1]) + 1)
+    if not conflict.any():
+        return None
+    hidden_of = [_hidden_chunks(conflict, k) for k in range(len(conflict))]
+    frame_view, hidden = _frame_views(path, hidden_of)
+    vertex_object, triangle_object = b.objects_of(0), b.objects_of(1)
+    n_ground_vertices, n_ground_triangles = int(np.sum(vertex_object < 0)), int(np.sum(triangle_object < 0))
+    return Relief(base, frame_view, np.asarray(cameras, np.float64), hidden, path.ground[:, [0, 2]],
+                  path.ground[:, 1], chunk, lattice, b.parts[0][0][lattice][:, [0, 2]], n_ground_triangles,
+                  vertex_object[n_ground_vertices:], triangle_object[n_ground_triangles:],
+                  np.array(b.anchors).reshape(-1, 3)[:, [0, 2]], _own_ground(path, chunk, hidden_of, b))
+
+
 def build_world(T_world_cam: np.ndarray, rng: np.random.Generator, *, moving_object: bool = False) -> World:
     """Lay a street out around the camera path ``T_world_cam`` (N, 4, 4).
 
     The road follows the path (continued straight before its start and after its end); the
-    camera drives on its centre line, ``CAMERA_HEIGHT_M`` (1.65 m, KITTI) above the road. Objects
-    are placed with ``rng`` and kept off every part of the path (loops included). Objects, the
-    ground mesh and the path raster depend on a prefix of the path only, so a longer path extends
-    the world without changing it (except where the path loops back onto itself).
+    camera drives on its centre line, ``CAMERA_HEIGHT_M`` (1.65 m, KITTI) above the road (higher
+    only where the path climbs or drops faster than any road, see ``_MAX_GRADE``). Objects are
+    placed with ``rng`` and kept off every part of the path (loops included). Where the path comes
+    back near itself, every frame sees the ground of its own pass, with every object standing on
+    it (``World.relief``; render with the frame's index). Objects, the ground mesh and the path
+    raster depend on a prefix of the path only, so a longer path extends the world without
+    changing it (except where the path loops back onto itself).
     """
     path = _dense_path(T_world_cam)
     path_map = _path_map(path)
-    placer = _Placer(path_map)
     b = _MeshBuilder()
-    _ground_mesh(path, b)
+    lattice = _ground_mesh(path, b)
+    placer = _Placer(path, path_map, b)
     street_rng, mover_rng = rng.spawn(2)
     _street(path, placer, b, street_rng)
     mover, T_world_mover = _mover(path, T_world_cam, mover_rng) if moving_object else (None, None)
-    return World(b.build(), path_map, mover, T_world_mover)
+    base = b.build()
+    relief = _relief(path, lattice, b, base, T_world_cam[:, :3, 3])
+    static = base if relief is None else relief.mesh(0)
+    return World(static, path_map, mover, T_world_mover, relief)

@@ -23,6 +23,11 @@ The sequence id (and seed) picks the world; the number of frames does not change
 drive is generated for 4000 frames and a sequence takes its first ``frames`` poses, and the street
 is laid out along them plus 100 more, so a longer sequence starts with the same images (only
 content beyond the laid-out street, more than about 100 m past the last frame, can differ).
+
+With ``poses`` (a real trajectory, e.g. a whole KITTI sequence), the street is laid out along the
+poses; where they come back to a place at another height, every frame is rendered with the view
+of the world its pass sees (see :class:`vo.data.synth.world.Relief`). :func:`sequence_world`
+gives the poses and the world without rendering, for checks (``tools/synth_world_check.py``).
 """
 
 from __future__ import annotations
@@ -45,15 +50,17 @@ from tqdm import tqdm
 
 from vo.data.images import write_depth_png, write_png
 from vo.data.synth.render import RenderedFrame, Renderer
-from vo.data.synth.world import CAMERA_HEIGHT_M, build_world, default_trajectory, rebase
+from vo.data.synth.world import CAMERA_HEIGHT_M, World, build_world, default_trajectory, rebase
 from vo.errors import DataError, TrajectoryFileError
 from vo.geometry import intrinsics_matrix, resize_intrinsics
 from vo.trajectory_io import atomic_write_text, read_trajectory, write_kitti
 
 log = logging.getLogger(__name__)
 
-#: Bump when the rendering changes, so that cached sequences are rendered again.
-SYNTH_VERSION = 4
+#: Bump when the rendering changes, so that cached sequences are rendered again. 5: worlds along
+#: trajectories that come back near themselves show each pass its own ground; tight corners are
+#: built up; the road past the last pose keeps its grade.
+SYNTH_VERSION = 5
 BASELINE_M = 0.54
 FRAME_RATE_HZ = 10.0
 RAW_DATE = "2000_01_01"
@@ -233,10 +240,23 @@ def _write_raw_calib(path: Path, text: str) -> None:
         atomic_write_text(path, text)
 
 
+def sequence_world(params: SynthParams) -> tuple[np.ndarray, World]:
+    """The camera poses (N, 4, 4) and the world of a sequence, exactly as they are rendered.
+
+    For checks and benchmarks that need the geometry without rendering every frame.
+    """
+    T_world_cam, T_layout = _trajectories(params)
+    return T_world_cam, _world(params, T_layout)
+
+
+def _world(params: SynthParams, T_layout: np.ndarray) -> World:
+    world_seed = _seed_sequence(params.seq, params.seed).spawn(3)[1]
+    return build_world(T_layout, np.random.default_rng(world_seed), moving_object=params.moving_object)
+
+
 def _render_into(folder: Path, params: SynthParams, T_world_cam: np.ndarray, T_layout: np.ndarray, K: np.ndarray,
                  progress: bool) -> None:
-    world_seed = _seed_sequence(params.seq, params.seed).spawn(3)[1]
-    world = build_world(T_layout, np.random.default_rng(world_seed), moving_object=params.moving_object)
+    world = _world(params, T_layout)
     renderer = Renderer(world, K, params.width, params.height, BASELINE_M)
     gains = exposure_gains(params)
     if params.layout == "odometry":
@@ -254,7 +274,7 @@ def _render_into(folder: Path, params: SynthParams, T_world_cam: np.ndarray, T_l
         pending: deque[Future] = deque()
         for i in tqdm(range(params.frames), desc=f"vo-synth {params.seq}", unit="frame", disable=not progress):
             mover = None if world.T_world_mover is None else world.T_world_mover[i]
-            frame = renderer.render(T_world_cam[i], T_world_mover=mover, gain=float(gains[i]))
+            frame = renderer.render(T_world_cam[i], frame=i, T_world_mover=mover, gain=float(gains[i]))
             pending.append(pool.submit(_write_frame, dirs, names[i], frame))
             while len(pending) > 4:
                 pending.popleft().result()

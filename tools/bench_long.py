@@ -205,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     todo = [(s, d) for s in args.seq for d in args.depth if args.redo or f"{s}_{d}" not in results]
     print(f"{len(todo)} runs to do, {len(results)} done before", flush=True)
     start = time.perf_counter()
+    done = 0
     for seq in tqdm(list(dict.fromkeys(s for s, _ in todo)), desc="sequences", unit="seq"):
         root = render(seq, args.poses, args.cache)
         for depth in [d for s, d in todo if s == seq]:
@@ -213,11 +214,14 @@ def main(argv: list[str] | None = None) -> int:
             tmp = results_path.with_suffix(".tmp")
             tmp.write_text(json.dumps({k: asdict(v) for k, v in results.items()}, indent=1) + "\n")
             os.replace(tmp, results_path)
-            write_table(results, args.table, f"This invocation ran {len(todo)} runs in "
-                        f"{(time.perf_counter() - start) / 60:.0f} min so far.")
+            done += 1
+            write_table(results, args.table, f"The last invocation ran {done} of its {len(todo)} runs in "
+                        f"{(time.perf_counter() - start) / 60:.0f} min (rendering included).")
             tqdm.write(f"{seq} {depth}: exit {result.exit_code}, t_err {_fmt(result.t_err_sim3, '.2f')} % (Sim(3)), "
                        f"ATE {_fmt(result.ate_sim3_m, '.2f')} m, {_fmt(result.fps, '.1f')} frames/s, "
                        f"{result.peak_rss_mb:.0f} MB, {result.failure or 'ok'}")
+    if not todo and results:
+        write_table(results, args.table, "Every run was already done; the table was rewritten from results.json.")
     for line in targets(results):
         print(line)
     print(f"wrote {args.table} and {args.table.with_suffix('.json')}")

@@ -22,10 +22,14 @@ mid-run): each measurement's information is conditioned (:func:`condition_inform
 unit-free condition number is capped, so a DVO solve that saw only road or sky, which leaves a
 direction almost unobserved, cannot give a numerically singular factor); keys the tracker still
 uses are kept in the window (:meth:`PoseGraph.keep`) and a measurement on a key that has left it
-goes to the batch solve only. Whatever is left (a failed smoother step) is caught: the smoother is
-re-seeded from its current estimates with a prior on the oldest key of each connected part of the
-window, logged and counted (:attr:`PoseGraph.stats`). The final batch solve falls back to the
-online estimates if it fails.
+goes to the batch solve only. What is left is gtsam's own: its incremental fixed-lag smoother
+cannot always marginalise a key that iSAM2's partial re-elimination has left inside the Bayes
+tree instead of at a leaf (borglab/gtsam issues 1638 and 1976, pull request 1890), which an old
+keyframe kept in the window next to frames being marginalised can cause; seen once in 4541 frames
+of a synthetic drive along KITTI 00 with exact depth (frame 3955). So a failed smoother step is
+caught: the smoother is re-seeded from its current estimates with a prior on the oldest key of
+each connected part of the window, logged and counted (:attr:`PoseGraph.stats`). The final batch
+solve falls back to the online estimates if it fails.
 """
 
 from __future__ import annotations

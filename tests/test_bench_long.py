@@ -1,0 +1,45 @@
+"""tools/bench_long.py on a short trajectory: renders once, runs, writes the table, resumes."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from vo.data.synth.writer import make_params, sequence_trajectory
+from vo.trajectory_io import write_kitti
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_long", REPO / "tools" / "bench_long.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["bench_long"] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_bench_long_runs_resumes_and_writes_its_table(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    poses = tmp_path / "poses"
+    poses.mkdir()
+    write_kitti(poses / "04.txt", sequence_trajectory(make_params("04", frames=40)))
+    args = ["--seq", "04", "--depth", "gt", "--poses", str(poses), "--cache", str(tmp_path / "cache"),
+            "--out", str(tmp_path / "out"), "--table", str(tmp_path / "LONG.md")]
+    bench = _bench()
+    assert bench.main(args) == 0
+    first = capsys.readouterr().out
+    assert "AVX2" in first and "1 runs to do, 0 done before" in first
+    doc = json.loads((tmp_path / "LONG.json").read_text())
+    (run,) = doc["runs"]
+    assert run["seq"] == "04" and run["depth"] == "gt" and run["exit_code"] == 0 and run["frames"] == 40
+    assert run["ate_sim3_m"] < 0.01 * run["path_m"] and run["peak_rss_mb"] > 50 and run["graph_fallbacks"] == 0
+    table = (tmp_path / "LONG.md").read_text()
+    assert "| 04 | gt | 40 |" in table and "No crash on any run: met" in table
+    assert bench.main(args) == 0  # resumed: nothing is run again
+    assert "0 runs to do, 1 done before" in capsys.readouterr().out
+    assert json.loads((tmp_path / "LONG.json").read_text())["runs"] == doc["runs"]

@@ -81,10 +81,7 @@ def test_a_stop_longer_than_the_graph_window_completes(stop_root: Path, tmp_path
     # While standing still the estimate stands still too (no drift over 12 s).
     stopped = est.positions_xyz[MOVING_BEFORE : MOVING_BEFORE + STOP_FRAMES]
     assert np.ptp(stopped, axis=0).max() < 0.01 * gt.path_length()
-    if depth == "gt":
-        assert ate < 0.01 * gt.path_length()
-    else:
-        assert ate < 0.03 * gt.path_length()
+    assert ate < 0.01 * gt.path_length()  # measured: gt 0.007 m, stereo 0.028 m over 50 m
 
 
 class _BlankStretch:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -31,6 +33,10 @@ def test_bench_long_runs_resumes_and_writes_its_table(tmp_path: Path, capsys: py
     args = ["--seq", "04", "--depth", "gt", "--poses", str(poses), "--cache", str(tmp_path / "cache"),
             "--out", str(tmp_path / "out"), "--table", str(tmp_path / "LONG.md")]
     bench = _bench()
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    (tmp_path / "out" / "claims").mkdir(parents=True)
+    (tmp_path / "out" / "claims" / "04").write_text(f"{gone.pid}\n")  # a stale claim: taken over
     assert bench.main(args) == 0
     first = capsys.readouterr().out
     assert "AVX2" in first and "1 runs to do, 0 done before" in first
@@ -43,3 +49,7 @@ def test_bench_long_runs_resumes_and_writes_its_table(tmp_path: Path, capsys: py
     assert bench.main(args) == 0  # resumed: nothing is run again
     assert "0 runs to do, 1 done before" in capsys.readouterr().out
     assert json.loads((tmp_path / "LONG.json").read_text())["runs"] == doc["runs"]
+    assert not (tmp_path / "out" / "claims" / "04").exists()  # released when done
+    (tmp_path / "out" / "claims" / "04").write_text(f"{os.getppid()}\n")  # another live process has it
+    assert bench.main([*args, "--redo"]) == 0
+    assert "04: another bench_long process has it; skipped" in capsys.readouterr().out

@@ -11,7 +11,9 @@ failed.
 
 Resumable: a (sequence, depth) whose result is in ``--out`` is not run again (``--redo`` runs it
 anyway); the table is rewritten after every run, so an interrupted benchmark keeps what it did.
-One sequence at a time: ``--seq 09``.
+One sequence at a time: ``--seq 09``. Several processes can share one ``--out`` (e.g. one per
+core): each claims a sequence before it starts on it (``OUT/claims/NN``, taken over when the
+process that claimed it is gone).
 
     .venv/bin/python tools/bench_long.py [--seq 00 ... 10] [--depth gt stereo model]
         [--cache DIR] [--out DIR] [--table docs/LONG_DRIVE.md] [--redo]
@@ -134,6 +136,65 @@ def run_one(seq: str, depth: str, root: Path, out: Path, threads: int, extra: li
     return result
 
 
+def claim(out: Path, seq: str) -> bool:
+    """Take ``seq`` for this process, so that several processes can share the sequences of one
+    benchmark (one per core): an exclusive claim file ``OUT/claims/NN`` holding the pid. A claim
+    whose process is gone (killed, interrupted) is stale and taken over."""
+    folder = out / "claims"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / seq
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            if _alive(path):
+                return False
+            path.unlink(missing_ok=True)
+            continue
+        os.write(fd, f"{os.getpid()}\n".encode())
+        os.close(fd)
+        return True
+    return False
+
+
+def _alive(claim_file: Path) -> bool:
+    """Whether the process named in a claim file still runs."""
+    try:
+        pid = int(claim_file.read_text().strip() or 0)
+    except (ValueError, FileNotFoundError):
+        return False
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def release(out: Path, seq: str) -> None:
+    (out / "claims" / seq).unlink(missing_ok=True)
+
+
+def load_results(path: Path) -> dict[str, LongRun]:
+    """Every result saved so far (by any process)."""
+    if not path.is_file():
+        return {}
+    return {k: LongRun(**v) for k, v in json.loads(path.read_text()).items()}
+
+
+def save_result(path: Path, result: LongRun) -> dict[str, LongRun]:
+    """Add one result to ``path`` (re-read first: other processes may have added theirs), atomically."""
+    results = load_results(path)
+    results[f"{result.seq}_{result.depth}"] = result
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps({k: asdict(v) for k, v in results.items()}, indent=1) + "\n")
+    os.replace(tmp, path)
+    return results
+
+
 def _fmt(value: float | int | None, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
@@ -199,27 +260,26 @@ def main(argv: list[str] | None = None) -> int:
     print(describe_cpu(), flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "results.json"
-    results: dict[str, LongRun] = {}
-    if results_path.is_file():
-        results = {k: LongRun(**v) for k, v in json.loads(results_path.read_text()).items()}
+    results = load_results(results_path)
     todo = [(s, d) for s in args.seq for d in args.depth if args.redo or f"{s}_{d}" not in results]
     print(f"{len(todo)} runs to do, {len(results)} done before", flush=True)
     start = time.perf_counter()
     done = 0
     for seq in tqdm(list(dict.fromkeys(s for s, _ in todo)), desc="sequences", unit="seq"):
+        if not claim(args.out, seq):
+            tqdm.write(f"{seq}: another bench_long process has it; skipped")
+            continue
         root = render(seq, args.poses, args.cache)
         for depth in [d for s, d in todo if s == seq]:
             result = run_one(seq, depth, root, args.out, args.threads, args.extra)
-            results[f"{seq}_{depth}"] = result
-            tmp = results_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps({k: asdict(v) for k, v in results.items()}, indent=1) + "\n")
-            os.replace(tmp, results_path)
+            results = save_result(results_path, result)
             done += 1
             write_table(results, args.table, f"The last invocation ran {done} of its {len(todo)} runs in "
                         f"{(time.perf_counter() - start) / 60:.0f} min (rendering included).")
             tqdm.write(f"{seq} {depth}: exit {result.exit_code}, t_err {_fmt(result.t_err_sim3, '.2f')} % (Sim(3)), "
                        f"ATE {_fmt(result.ate_sim3_m, '.2f')} m, {_fmt(result.fps, '.1f')} frames/s, "
                        f"{result.peak_rss_mb:.0f} MB, {result.failure or 'ok'}")
+        release(args.out, seq)
     if not todo and results:
         write_table(results, args.table, "Every run was already done; the table was rewritten from results.json.")
     for line in targets(results):

@@ -122,7 +122,9 @@ def test_real_kitti_06_with_stereo_depth(kitti_root: Path, tmp_path: Path) -> No
     assert all(f["dvo_ok"] for f in info["frames"])
 
 
-def test_ctrl_c_writes_what_was_tracked(synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_or_sigterm_writes_what_was_tracked(synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                   sig: signal.Signals, code: int) -> None:
     import vo.pipeline
 
     opened = vo.pipeline.open_frame_source
@@ -141,15 +143,15 @@ def test_ctrl_c_writes_what_was_tracked(synth_root: Path, tmp_path: Path, monkey
         def stream(self):
             for frame in self.source.stream():
                 if frame.index == 12:
-                    os.kill(os.getpid(), signal.SIGINT)
+                    os.kill(os.getpid(), sig)
                 yield frame
 
     monkeypatch.setattr(vo.pipeline, "open_frame_source", lambda *a: (Interrupting(opened(*a)[0]), "00"))
     out = tmp_path / "out"
     assert _vo_run("--dataset", "synthetic", "--root", str(synth_root), "--seq", "00", "--synthetic-frames",
-                   str(SYNTH_FRAMES), "--out", str(out)) == 130  # like any program stopped by Ctrl-C
+                   str(SYNTH_FRAMES), "--out", str(out)) == code  # 128 + the signal, as for any program
     info = json.loads((out / "run.json").read_text())
-    assert info["interrupted"] is True and info["num_frames"] == 13
+    assert info["interrupted"] is True and info["num_frames"] == 13 and info["stopped_by"] == sig.name
     assert len(read_kitti(out / "00.txt")) == 13 and (out / "eval.json").is_file()
 
 

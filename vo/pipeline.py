@@ -14,6 +14,7 @@ flagged as dropped); more than ``max_dropped_frames`` of them in a row stop the 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import shutil
 import signal
@@ -240,7 +241,7 @@ class RunResult:
         timings_s: seconds per stage (``read``, ``depth``, ``tracking``, ``graph`` (online iSAM2
             steps), ``graph_final`` (the final batch optimisation), ``viz``) and ``total``.
         fps: processed frames per second over the whole loop.
-        interrupted: the run was stopped by Ctrl-C.
+        interrupted: the run was stopped by Ctrl-C or SIGTERM (``stopped_by`` says which).
         working_size: (width, height) tracking ran at.
         K: intrinsics at the working size.
         depth_metric: whether the depth source gave metres.
@@ -270,30 +271,35 @@ class RunResult:
     dropped_frames: tuple[int, ...] = ()
     graph_stats: dict[str, Any] | None = None
     mapping_stats: dict[str, Any] | None = None
+    stopped_by: str | None = None
 
 
 class _StopFlag:
-    """Set by the first Ctrl-C (SIGINT) while installed; a second one raises KeyboardInterrupt."""
+    """Set by the first Ctrl-C (SIGINT) or SIGTERM while installed (a batch system's stop); a
+    second one raises KeyboardInterrupt (the loop stops at once; what was tracked is still kept)."""
 
     def __init__(self) -> None:
         self.stop = False
+        self.signal: str | None = None
 
     def _handle(self, signum: int, frame: Any) -> None:
         if self.stop:
             raise KeyboardInterrupt
         self.stop = True
-        log.warning("Ctrl-C: finishing after this frame (press again to abort)")
+        self.signal = signal.Signals(signum).name
+        log.warning("%s: finishing after this frame (again to stop at once)", self.signal)
 
     @contextlib.contextmanager
     def installed(self) -> Iterator[_StopFlag]:
         if threading.current_thread() is not threading.main_thread():
             yield self
             return
-        previous = signal.signal(signal.SIGINT, self._handle)
+        previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             yield self
         finally:
-            signal.signal(signal.SIGINT, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
 
 def _trajectory(poses: np.ndarray, frames: FrameLog) -> Trajectory:
@@ -343,11 +349,13 @@ def run_pipeline(
                     bar.set_postfix(fps=f"{loop.fps(start):.1f}", kf=loop.frames.num_keyframes)
         except KeyboardInterrupt:
             loop.interrupted = True
+            flag.signal = flag.signal or "SIGINT"
             log.warning("Ctrl-C again: stopping now, writing what was tracked")
         except Exception as exc:  # any stage: the run stops, and what was tracked is kept
             loop.fail(timer.failed_stage or "pipeline", exc)
     loop_s = time.perf_counter() - start
-    return loop.finish(start, loop_s)
+    result = loop.finish(start, loop_s)
+    return dataclasses.replace(result, stopped_by=flag.signal) if loop.interrupted else result
 
 
 class _Loop:
@@ -678,6 +686,7 @@ def _run_info(request: RunRequest, name: str, spec: str, config: RunConfig, resu
         "num_failed_frames": int((~dvo_ok).sum()),
         "dropped_frames": list(result.dropped_frames),
         "interrupted": result.interrupted,
+        "stopped_by": result.stopped_by,
         "failure": None if result.failure is None else result.failure.to_dict(),
         "graph": result.graph_stats,
         "mapping": result.mapping_stats,

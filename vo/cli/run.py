@@ -101,4 +101,6 @@ def main(argv: list[str] | None = None) -> int:
     if result.failure is not None:
         print(f"error: {result.failure.message()} (what was tracked is in {summary.out})", file=sys.stderr)
         return 1
-    return 130 if result.interrupted else 0
+    if result.interrupted:
+        return 143 if result.stopped_by == "SIGTERM" else 130  # 128 + the signal, as a shell reports it
+    return 0

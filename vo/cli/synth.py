@@ -25,7 +25,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="extra seed mixed with the sequence id (default 0)")
     p.add_argument("--poses", type=Path, default=None,
                    help="drive the camera along this trajectory (KITTI or TUM file, camera to world); "
-                   "the street is laid out around it")
+                   "the street is laid out around it, loops included (where it comes back to a place at "
+                   "another height, each pass sees its own ground)")
     p.add_argument("--layout", choices=LAYOUTS, default="odometry",
                    help="odometry: ROOT/sequences/NN + ROOT/poses/NN.txt; raw: ROOT/DATE/DATE_drive_00NN_sync")
     p.add_argument("--exposure-changes", action="store_true", help="vary the exposure smoothly over time")

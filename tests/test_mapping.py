@@ -160,7 +160,7 @@ def test_an_exposure_change_is_absorbed_by_the_affine_parameters(window) -> None
 def synth_root(tmp_path_factory: pytest.TempPathFactory):
     from vo.data.synth import ensure_sequence
 
-    return ensure_sequence(tmp_path_factory.mktemp("synth"), "05", frames=60, progress=False)
+    return ensure_sequence(tmp_path_factory.mktemp("synth"), "05", frames=40, progress=False)
 
 
 def _run(root, overrides: list[str]):

@@ -73,7 +73,7 @@ ba:  # the local photometric bundle adjustment over the keyframe window (``vo.ma
   min_gradient: 6.0  # a point's gradient must beat its cell's median by this (intensity levels per pixel).
   block: 16  # point selection takes the strongest pixel per block x block cell, then halves the cell until the keyframe's share is met.
   prior_scale: fixed  # fixed (every prior at scale 1), free (each keyframe's prior gets its own scale, tied by the overlap and scale_weight) or auto (free for relative-unit depth); free drifted on a synthetic world with the shipped model (ATE 1.06 m against 0.28 m fixed, 0.33 m without bundle adjustment).
-  refine_depth: true  # rebuild each new keyframe's dense depth for the front end from its refined points (a smooth correction per 32-pixel cell).
+  refine_depth: true  # rebuild each new keyframe's dense depth for the front end from the window's refined points projected into it (a smooth correction per 32-pixel cell); relative-unit depth only (correcting exact depth this way gave 1.77x the front end's ATE on a synthetic world).
   graph_information_scale: 1.0  # factor on the information of the oldest-to-newest relative pose handed to the pose graph; 0 adds none.
 rerun:  # the Rerun view.
   mode: "off"  # ``off``, ``save`` (write an .rrd, headless) or ``live`` (spawn or connect to a viewer).

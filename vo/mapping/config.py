@@ -50,8 +50,10 @@ class BAConfig:
             relative-unit depth, fixed for metric depth (ground truth, stereo). Default ``fixed``:
             free scales drifted (a synthetic world with the shipped model: ATE 0.33 m without
             bundle adjustment, 1.06 m with free scales, 0.28 m with fixed ones).
-        refine_depth: rebuild each new keyframe's dense depth for the front end from the refined
-            points (a smooth per-region correction of the source's depth).
+        refine_depth: rebuild each new keyframe's dense depth for the front end from the window's
+            refined points (a smooth per-region correction of the source's depth); relative-unit
+            depth only: metric depth is kept as it is (correcting exact depth with points that
+            carry the poses' errors gave 1.77x the front end's ATE on a synthetic world).
         graph_information_scale: factor on the information of the relative pose (oldest
             keyframe of the window to the newest) handed to the pose graph; 0 adds none.
     """

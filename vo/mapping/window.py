@@ -104,6 +104,9 @@ class LocalMapper:
         self.config = config
         self.free_scale = config.prior_scale == "free" or (config.prior_scale == "auto" and not metric)
         self.prior_weight = config.prior_weight_metric if metric else config.prior_weight
+        # Metric depth goes to the front end as it is: correcting exact depth with the window's
+        # points (which carry the poses' errors) doubled the ATE on a synthetic world.
+        self.refine_depth = config.refine_depth and not metric
         self.keyframes: list[_Keyframe] = []
         self._history: list[tuple[float, int, int, int]] = []  # seconds, iterations, points, outliers
 
@@ -118,7 +121,7 @@ class LocalMapper:
         stats = self.optimize()
         stats["seconds"] = time.perf_counter() - start
         self._history.append((stats["seconds"], int(stats["iterations"]), int(stats["points"]), int(stats["outliers"])))
-        refined = self._refined_depth(kf) if cfg.refine_depth and len(self.keyframes) > 1 else None
+        refined = self._refined_depth(kf) if self.refine_depth and len(self.keyframes) > 1 else None
         return MapperUpdate(poses={k.index: k.T_world_cam.copy() for k in self.keyframes}, depth=refined,
                             relative=self._relative(stats), stats=stats)
 

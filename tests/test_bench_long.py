@@ -43,7 +43,8 @@ def test_bench_long_runs_resumes_and_writes_its_table(tmp_path: Path, capsys: py
     doc = json.loads((tmp_path / "LONG.json").read_text())
     (run,) = doc["runs"]
     assert run["seq"] == "04" and run["depth"] == "gt" and run["exit_code"] == 0 and run["frames"] == 40
-    assert run["ate_sim3_m"] < 0.01 * run["path_m"] and run["peak_rss_mb"] > 50 and run["graph_fallbacks"] == 0
+    assert run["ate_sim3_m"] < 0.01 * run["path_m"] and run["graph_fallbacks"] == 0
+    assert run["rss_source"] == "VmHWM" and 50 < run["peak_rss_mb"] < 4000
     table = (tmp_path / "LONG.md").read_text()
     assert "| 04 | gt | 40 |" in table and "No crash on any run: met" in table
     assert bench.main(args) == 0  # resumed: nothing is run again

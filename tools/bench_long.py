@@ -6,7 +6,7 @@ then ``vo-run`` tracks it with each depth source (``gt``, ``stereo``, ``model``)
 own process so that its peak memory is its own. Per sequence and depth source the table gives the
 KITTI devkit's t_err % and r_err deg/100 m (segments 100..800 m, every 10 frames; Sim(3)-aligned
 as the monocular leaderboards report them, and unaligned), ATE after SE(3) and Sim(3), frames/s,
-peak RSS, frames DVO could not track, dropped frames, pose-graph fallbacks, and whether the run
+peak RSS (vo-run's own ``VmHWM``, in run.json), frames DVO could not track, dropped frames, pose-graph fallbacks, and whether the run
 failed.
 
 Resumable: a (sequence, depth) whose result is in ``--out`` is not run again (``--redo`` runs it
@@ -70,6 +70,7 @@ class LongRun:
     dropped_frames: int | None = None
     graph_fallbacks: int | None = None
     failure: str | None = None
+    rss_source: str = "wait4"  # "VmHWM" when vo-run recorded its own peak
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -122,6 +123,9 @@ def run_one(seq: str, depth: str, root: Path, out: Path, threads: int, extra: li
         result.failure = f"exit {code}, nothing written: {tail[0][:200]}"
         return result
     info = json.loads(info_path.read_text())
+    if info.get("peak_rss_mb") is not None:  # vo-run's own VmHWM: wait4's includes our size at fork
+        result.peak_rss_mb = float(info["peak_rss_mb"])
+        result.rss_source = "VmHWM"
     ev = info.get("evaluation") or {}
     result.fps = info.get("fps")
     result.t_err_sim3, result.r_err_sim3 = ev.get("kitti_t_err_pct[sim3]"), ev.get("kitti_r_err_deg_per_100m[sim3]")
@@ -210,10 +214,14 @@ def write_table(results: dict[str, LongRun], path: Path, elapsed_note: str) -> N
         "ground-truth trajectory (all frames, 416x128, colour camera 2); `vo-run` with its default",
         "config tracks it with each depth source. t_err / r_err: KITTI devkit (segments 100..800 m,",
         "every 10 frames) after Sim(3) alignment and without alignment; ATE: evo APE RMSE after SE(3)",
-        "and Sim(3). Peak RSS: the vo-run process's (wait4). Failed frames: DVO did not converge, the",
+        "and Sim(3). Peak RSS: the vo-run process's (`peak_rss_mb` in its run.json, VmHWM). Failed frames: DVO did not converge, the",
         "pose is the motion model's. Graph fallbacks: online smoother steps re-seeded after a gtsam error.",
         "",
         f"Machine: {describe_cpu()}. {elapsed_note}",
+        "",
+        "Peak RSS marked * came from wait4 before vo-run recorded its own (VmHWM): on Linux a child's",
+        "ru_maxrss starts at the parent's size at fork, so it includes the benchmark process's (which",
+        "renders the worlds); those figures are not the run's own. `--redo` measures them again.",
         "",
         "| seq | depth | frames | path m | t_err % sim3 | r_err °/100m sim3 | t_err % none | ATE SE(3) m "
         "| ATE Sim(3) m | frames/s | peak RSS MB | failed frames | graph fallbacks | exit | failure |",
@@ -223,7 +231,7 @@ def write_table(results: dict[str, LongRun], path: Path, elapsed_note: str) -> N
         lines.append(
             f"| {r.seq} | {r.depth} | {r.frames} | {r.path_m:.0f} | {_fmt(r.t_err_sim3, '.2f')} | "
             f"{_fmt(r.r_err_sim3, '.3f')} | {_fmt(r.t_err_none, '.2f')} | {_fmt(r.ate_se3_m, '.2f')} | "
-            f"{_fmt(r.ate_sim3_m, '.2f')} | {_fmt(r.fps, '.1f')} | {r.peak_rss_mb:.0f} | "
+            f"{_fmt(r.ate_sim3_m, '.2f')} | {_fmt(r.fps, '.1f')} | {r.peak_rss_mb:.0f}{'' if r.rss_source == 'VmHWM' else '*'} | "
             f"{_fmt(r.failed_frames, 'd')} | {_fmt(r.graph_fallbacks, 'd')} | {r.exit_code} | {r.failure or ''} |"
         )
     lines += ["", "## Targets", ""] + [f"- {t}" for t in targets(results)] + [""]
@@ -247,7 +255,8 @@ def targets(results: dict[str, LongRun]) -> list[str]:
     over = [f"{r.seq} ({r.t_err_sim3:.2f} %)" for r in gt if r.t_err_sim3 >= T_ERR_GT_TARGET]
     out.append(f"--depth gt t_err (Sim(3)) under {T_ERR_GT_TARGET:g} % on every sequence: "
                f"{'met' if gt and not over else 'NOT met: ' + ', '.join(over) if over else 'no run yet'}.")
-    rss = {r.seq: r.peak_rss_mb for r in runs if r.depth == "model"} or {r.seq: r.peak_rss_mb for r in runs}
+    own = [r for r in runs if r.rss_source == "VmHWM"]
+    rss = {r.seq: r.peak_rss_mb for r in own if r.depth == "model"} or {r.seq: r.peak_rss_mb for r in own}
     if "00" in rss and "04" in rss:
         diff = rss["00"] - rss["04"]
         out.append(f"Memory flat in sequence length (peak RSS of 00, 4541 frames, within {RSS_FLAT_MB:g} MB of 04, "
@@ -281,7 +290,9 @@ def main(argv: list[str] | None = None) -> int:
                        f"{result.peak_rss_mb:.0f} MB, {result.failure or 'ok'}")
         release(args.out, seq)
     if not todo and results:
-        write_table(results, args.table, "Every run was already done; the table was rewritten from results.json.")
+        missing = [f"{q}/{d}" for q in SEQUENCES for d in DEPTHS if f"{q}_{d}" not in results]
+        write_table(results, args.table, f"Rewritten from results.json: {len(results)} runs done"
+                    + (f"; not yet: {', '.join(missing)} (run `python tools/bench_long.py`)." if missing else "."))
     for line in targets(results):
         print(line)
     print(f"wrote {args.table} and {args.table.with_suffix('.json')}")

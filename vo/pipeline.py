@@ -662,6 +662,19 @@ def _place_rrd(written: Path, target: Path | None) -> None:
     shutil.move(written, target)
 
 
+def peak_rss_mb() -> float | None:
+    """This process's peak resident memory in MB since it started the program (Linux ``VmHWM``:
+    unlike ``getrusage``'s ``ru_maxrss``, it does not inherit the parent's size at fork); None
+    where /proc is not there."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
 def _run_info(request: RunRequest, name: str, spec: str, config: RunConfig, result: RunResult,
               timings: dict[str, float], evaluation: TrajectoryEvaluation | None,
               evaluation_error: str | None) -> dict[str, Any]:
@@ -680,6 +693,7 @@ def _run_info(request: RunRequest, name: str, spec: str, config: RunConfig, resu
         "environment": environment(),
         "timings_s": timings,
         "fps": result.fps,
+        "peak_rss_mb": peak_rss_mb(),
         "num_frames": len(result.frames),
         "num_keyframes": result.frames.num_keyframes,
         "frames": result.frames.records(),

@@ -13,6 +13,8 @@ from tests.conftest import shared_path
 from training.depth_eval import (
     compute_depth_metrics,
     evaluate_image,
+    evaluate_image_with_baseline,
+    evaluate_with_baseline,
     garg_crop_mask,
     kitti_object_samples,
     lidar_depth_map,
@@ -151,3 +153,59 @@ def test_odometry_samples_read_gt_depth_and_a_stereo_reference(tmp_path: Path) -
                  "--every", "3", "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["reference"] == "stereo" and len(doc["per_image"]) == 2 and doc["mean"]["abs_rel"] > 0.0
+
+
+def test_dense_protocol_keeps_the_rows_above_the_garg_crop() -> None:
+    gt = np.zeros((100, 300), dtype=np.float32)
+    gt[:30] = 10.0  # only above the Garg crop: nothing for eigen, everything for dense
+    gt[:30, :5] = 0.5  # under 1 m: not in the dense range
+    gt[:30, 5:10] = 85.0  # beyond 80 m
+    assert evaluate_image(gt, np.ones_like(gt)) is None
+    m = evaluate_image(gt, np.where(gt > 0, gt, 1.0), protocol="dense")
+    assert m.abs_rel == pytest.approx(0.0, abs=1e-6)
+    half = evaluate_image(gt, np.where(np.arange(300) < 150, 10.0, 13.0)[None].repeat(100, 0), protocol="dense",
+                          median_scaling=False)
+    assert half.abs_rel == pytest.approx(0.3 * 150 / 290)  # pixels 10..149 right, 150..299 30 % off
+
+
+def test_constant_baseline_is_the_median_on_the_same_pixels(rng: np.random.Generator) -> None:
+    gt = _gt(rng)
+    pred = np.where(gt > 0, gt, 10.0) * rng.uniform(0.8, 1.2, size=gt.shape)
+    pred[:, :20] = np.nan  # pixels the prediction does not cover leave the constant's mask too
+    model, constant = evaluate_image_with_baseline(gt, pred)
+    assert model == evaluate_image(gt, pred)
+    mask = garg_crop_mask(*gt.shape) & (gt > 1e-3) & (gt < 80.0)
+    mask[:, :20] = False
+    g = gt[mask].astype(np.float64)
+    assert constant.abs_rel == pytest.approx(np.mean(np.abs(g - np.median(g)) / g), rel=1e-9)
+    assert constant == compute_depth_metrics(g, np.full_like(g, np.median(g)))
+    assert constant.abs_rel > 0.3 > model.abs_rel  # wide-ranging truth: the constant is far off, the noisy truth is not
+    assert evaluate_image_with_baseline(np.zeros_like(gt), pred) is None
+
+    result = evaluate_with_baseline([(np.zeros((4, 4, 3), np.uint8), gt)] * 2, lambda image: 1.0 / pred)
+    assert result.count == 2 and result.mean.abs_rel == pytest.approx(model.abs_rel)
+    assert result.constant.abs_rel == pytest.approx(constant.abs_rel)
+    assert "constant" in result.format_table().splitlines()[2]
+
+
+@pytest.mark.slow
+def test_vo_eval_depth_stereo_on_the_real_clip_reports_the_constant(tmp_path: Path) -> None:
+    """The shipped model on real 06 (camera 0, every 5th frame) against SGBM: with the Garg crop
+    (the old default) it seems to beat a constant by far (0.269 against 0.439); on the whole image
+    (now the default for stereo) it barely does (0.542 against 0.561): the crop removes the top 40 %
+    of the rows, where the model's ground-plane ramp fails (docs/evaluation.md)."""
+    from training.cli_eval_depth import main
+    from vo.depth import DEFAULT_MODEL_PATH
+
+    root = shared_path("kitti")
+    figures = {}
+    for protocol in ("auto", "eigen"):
+        out = tmp_path / f"{protocol}.json"
+        assert main(["--model", str(DEFAULT_MODEL_PATH), "--odometry", str(root), "--seq", "06", "--camera", "0",
+                     "--reference", "stereo", "--every", "5", "--protocol", protocol, "--out", str(out)]) == 0
+        doc = json.loads(out.read_text())
+        assert len(doc["per_image"]) == len(doc["per_image_constant"]) == 11
+        figures[doc["protocol"]] = (doc["mean"]["abs_rel"], doc["constant"]["abs_rel"])
+    assert set(figures) == {"dense", "eigen"}
+    assert figures["dense"] == pytest.approx((0.542, 0.561), abs=0.01)
+    assert figures["eigen"] == pytest.approx((0.269, 0.439), abs=0.01)

@@ -1,10 +1,17 @@
-"""``vo-eval-depth``: single-image depth metrics of a checkpoint or ONNX model (Eigen or Make3D protocol).
+"""``vo-eval-depth``: single-image depth metrics of a checkpoint or ONNX model, beside a constant depth's.
 
     vo-eval-depth --model runs/hybrid/checkpoints/step_00100000.pt --kitti-object ../shared/data/kitti_object
     vo-eval-depth --model model.onnx --eigen-split eigen_test_files.txt --raw-root /data/kitti_raw
     vo-eval-depth --model model.onnx --list pairs.txt --protocol make3d     # lines: IMAGE DEPTH.png
     vo-eval-depth --model model.onnx --odometry ~/.cache/ddvo-vo/synthetic --seq 01 --every 10
-    vo-eval-depth --model model.onnx --odometry ../shared/data/kitti --seq 06 --camera 0 --reference stereo
+    vo-eval-depth --model model.onnx --odometry ../shared/data/kitti --seq 06 --camera 0 --reference stereo --every 5
+
+Every figure comes with the figure of a constant depth under the same protocol (same pixels, same
+per-image median scaling, so the constant becomes each image's median reference depth): a model
+that does not beat it has learnt no depth. Protocols: eigen (Garg crop, 1e-3..80 m; for LiDAR and
+rendered depth), dense (whole image, 1..80 m; for SGBM stereo, which covers the whole image),
+make3d (central crop, < 70 m). The default, auto, is dense with --reference stereo and eigen
+otherwise (docs/evaluation.md, "Depth").
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from training.depth_eval import (
         eigen_raw_samples,
-        evaluate_predictor,
+        evaluate_with_baseline,
         kitti_object_samples,
         list_file_samples,
         odometry_samples,
@@ -43,8 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reference", choices=("gt", "stereo"), default="gt",
                         help="reference depth for --odometry: gt = depth_N/ PNGs, stereo = SGBM on the stereo pair")
     parser.add_argument("--every", type=int, default=1, help="evaluate every N-th frame of --odometry (default 1)")
-    parser.add_argument("--protocol", choices=("eigen", "make3d"), default="eigen",
-                        help="eigen: Garg crop, 1e-3..80 m; make3d: central crop, < 70 m (both median-scaled)")
+    parser.add_argument("--protocol", choices=("auto", "eigen", "dense", "make3d"), default="auto",
+                        help="eigen: Garg crop, 1e-3..80 m; dense: whole image, 1..80 m; make3d: central crop, "
+                             "< 70 m (all median-scaled per image); auto (default): dense with --reference stereo, "
+                             "else eigen")
     parser.add_argument("--device", default="cpu", help="torch device for checkpoints (cpu, cuda)")
     parser.add_argument("--out", type=Path, help="write the mean and per-image metrics as JSON")
     args = parser.parse_args(argv)
@@ -61,15 +70,20 @@ def main(argv: list[str] | None = None) -> int:
                                    every=args.every)
     else:
         samples = eigen_raw_samples(args.eigen_split, args.raw_root)
+    protocol = args.protocol
+    if protocol == "auto":
+        protocol = "dense" if args.odometry and args.reference == "stereo" else "eigen"
     predict = load_predictor(args.model, args.device)
-    mean, per_image = evaluate_predictor(tqdm(samples, desc="eval", unit="image"), predict, protocol=args.protocol)
+    result = evaluate_with_baseline(tqdm(samples, desc="eval", unit="image"), predict, protocol=protocol)
     reference = f", {args.reference} reference depth" if args.odometry else ""
-    print(f"{args.protocol} protocol{reference}, {sum(m is not None for m in per_image)} images:")
-    print(mean.format_table())
+    print(f"{protocol} protocol{reference}, {result.count} images, per-image median scaling "
+          "(constant: a constant depth on the same pixels):")
+    print(result.format_table())
     if args.out:
-        doc = {"protocol": args.protocol, "model": str(args.model), "alignment": "per-image median scaling",
+        doc = {"protocol": protocol, "model": str(args.model), "alignment": "per-image median scaling",
                **({"reference": args.reference, "sequence": args.seq, "every": args.every} if args.odometry else {}),
-               "mean": mean.to_dict(),
-               "per_image": [None if m is None else m.to_dict() for m in per_image]}
+               "mean": result.mean.to_dict(), "constant": result.constant.to_dict(),
+               "per_image": [None if p is None else p[0].to_dict() for p in result.per_image],
+               "per_image_constant": [None if p is None else p[1].to_dict() for p in result.per_image]}
         atomic_write_text(args.out, json.dumps(doc, indent=2))
     return 0

@@ -9,6 +9,15 @@ sq rel, RMSE, RMSE log, and the fractions with ``max(gt/pred, pred/gt) < 1.25, 1
 Make3D protocol (paper section 5.3 after Godard et al.): the central crop of height = width / 2,
 ground truth under 70 m, the same median scaling; log10 error reported too.
 
+Dense protocol (``dense``, for references that cover the whole image, such as SGBM stereo on a
+real clip): no crop, reference depths in [1, 80] m, the same median scaling. The Garg crop exists
+because the LiDAR has no returns in the top ~40 % of the image; applied to a dense reference it
+discards exactly the rows where a ground-plane-like prediction fails (docs/evaluation.md).
+
+Constant baseline: every figure can be reported next to that of a constant prediction under the
+same mask and the same median scaling (the constant then becomes the per-image median of the
+reference), :func:`evaluate_with_baseline`. A model that does not beat it has learnt no depth.
+
 LiDAR projection: velodyne ``.bin`` (float32 x, y, z, reflectance), ``P_rect @ R_rect @
 T_cam_velo``; points with positive camera depth whose rounded pixel (integer-centre convention)
 lies inside the image; the nearest point wins where several fall into one pixel.
@@ -35,6 +44,10 @@ GARG_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
 EIGEN_MIN_DEPTH_M = 1e-3
 EIGEN_MAX_DEPTH_M = 80.0
 MAKE3D_MAX_DEPTH_M = 70.0
+DENSE_MIN_DEPTH_M = 1.0
+DENSE_MAX_DEPTH_M = 80.0
+#: The protocols :func:`evaluation_mask` knows.
+PROTOCOLS = ("eigen", "dense", "make3d")
 
 
 @dataclass(frozen=True)
@@ -109,6 +122,38 @@ def resize_prediction(pred_depth: np.ndarray, size_hw: tuple[int, int]) -> np.nd
     return cv2.resize(pred_depth.astype(np.float32), (size_hw[1], size_hw[0]), interpolation=cv2.INTER_LINEAR)
 
 
+def evaluation_mask(gt_depth: np.ndarray, pred: np.ndarray, protocol: str = "eigen") -> tuple[np.ndarray, float]:
+    """The pixels ``protocol`` evaluates (crop, reference range, finite positive prediction) and its depth cap.
+
+    Args:
+        gt_depth: (H, W) reference depth in metres (0 = none).
+        pred: (H, W) prediction already at the reference's size.
+        protocol: ``"eigen"`` (Garg crop, 1e-3..80 m), ``"dense"`` (no crop, 1..80 m) or ``"make3d"``
+            (central crop, < 70 m).
+    """
+    H, W = gt_depth.shape
+    if protocol == "eigen":
+        mask = garg_crop_mask(H, W) & (gt_depth > EIGEN_MIN_DEPTH_M) & (gt_depth < EIGEN_MAX_DEPTH_M)
+        cap = EIGEN_MAX_DEPTH_M
+    elif protocol == "dense":
+        mask = (gt_depth > DENSE_MIN_DEPTH_M) & (gt_depth < DENSE_MAX_DEPTH_M)
+        cap = DENSE_MAX_DEPTH_M
+    elif protocol == "make3d":
+        mask = central_crop_mask(H, W) & (gt_depth > 0) & (gt_depth < MAKE3D_MAX_DEPTH_M)
+        cap = MAKE3D_MAX_DEPTH_M
+    else:
+        raise DataError(f"unknown depth protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")
+    return mask & np.isfinite(pred) & (pred > 0), cap
+
+
+def _masked_metrics(gt_depth: np.ndarray, pred: np.ndarray, mask: np.ndarray, cap: float,
+                    median_scaling: bool) -> DepthMetrics:
+    gt, p = gt_depth[mask].astype(np.float64), pred[mask].astype(np.float64)
+    if median_scaling:
+        p = p * (np.median(gt) / np.median(p))
+    return compute_depth_metrics(gt, np.clip(p, EIGEN_MIN_DEPTH_M, cap))
+
+
 def evaluate_image(
     gt_depth: np.ndarray,
     pred_depth: np.ndarray,
@@ -121,25 +166,31 @@ def evaluate_image(
     Args:
         gt_depth: (H, W) metres.
         pred_depth: (h, w) depth in any consistent unit (resized to (H, W), then median-scaled).
-        protocol: ``"eigen"`` (Garg crop, 1e-3..80 m) or ``"make3d"`` (central crop, < 70 m).
+        protocol: see :func:`evaluation_mask`.
     """
-    H, W = gt_depth.shape
-    pred = resize_prediction(pred_depth, (H, W))
-    if protocol == "eigen":
-        mask = garg_crop_mask(H, W) & (gt_depth > EIGEN_MIN_DEPTH_M) & (gt_depth < EIGEN_MAX_DEPTH_M)
-        cap = EIGEN_MAX_DEPTH_M
-    elif protocol == "make3d":
-        mask = central_crop_mask(H, W) & (gt_depth > 0) & (gt_depth < MAKE3D_MAX_DEPTH_M)
-        cap = MAKE3D_MAX_DEPTH_M
-    else:
-        raise DataError(f"unknown depth protocol {protocol!r}; use 'eigen' or 'make3d'")
-    mask &= np.isfinite(pred) & (pred > 0)
+    pred = resize_prediction(pred_depth, gt_depth.shape)
+    mask, cap = evaluation_mask(gt_depth, pred, protocol)
     if not mask.any():
         return None
-    gt, p = gt_depth[mask].astype(np.float64), pred[mask]
-    if median_scaling:
-        p = p * (np.median(gt) / np.median(p))
-    return compute_depth_metrics(gt, np.clip(p, EIGEN_MIN_DEPTH_M, cap))
+    return _masked_metrics(gt_depth, pred, mask, cap, median_scaling)
+
+
+def evaluate_image_with_baseline(
+    gt_depth: np.ndarray,
+    pred_depth: np.ndarray,
+    *,
+    protocol: str = "eigen",
+) -> tuple[DepthMetrics, DepthMetrics] | None:
+    """``(prediction, constant)`` metrics of one image on the same pixels, both median-scaled; None if no valid pixel.
+
+    The constant is evaluated on the prediction's mask, so the two differ only in the depth values.
+    """
+    pred = resize_prediction(pred_depth, gt_depth.shape)
+    mask, cap = evaluation_mask(gt_depth, pred, protocol)
+    if not mask.any():
+        return None
+    return (_masked_metrics(gt_depth, pred, mask, cap, True),
+            _masked_metrics(gt_depth, np.ones_like(pred), mask, cap, True))
 
 
 def read_velodyne(path: str | os.PathLike) -> np.ndarray:
@@ -229,6 +280,47 @@ def evaluate_predictor(
         with np.errstate(divide="ignore"):
             per_image.append(evaluate_image(gt, 1.0 / inv_depth, protocol=protocol))
     return DepthMetrics.mean(m for m in per_image if m is not None), per_image
+
+
+@dataclass(frozen=True)
+class DepthEvaluation:
+    """A predictor's metrics beside those of a constant depth, on the same images, pixels and scaling.
+
+    Attributes:
+        mean: the predictor's mean over the images with valid pixels.
+        constant: the constant prediction's mean over the same images.
+        per_image: per-image ``(prediction, constant)`` metrics (None: no valid pixel).
+    """
+
+    mean: DepthMetrics
+    constant: DepthMetrics
+    per_image: list[tuple[DepthMetrics, DepthMetrics] | None]
+
+    @property
+    def count(self) -> int:
+        """Images that had valid pixels."""
+        return sum(p is not None for p in self.per_image)
+
+    def format_table(self) -> str:
+        """Both rows under one header, the prediction first."""
+        model, constant = self.mean.format_table().splitlines(), self.constant.format_table().splitlines()
+        return "\n".join([f"{'':>9} {model[0]}", f"{'model':>9} {model[1]}", f"{'constant':>9} {constant[1]}"])
+
+
+def evaluate_with_baseline(
+    samples: Iterable[tuple[np.ndarray, np.ndarray]],
+    predict: InverseDepthPredictor,
+    *,
+    protocol: str = "eigen",
+) -> DepthEvaluation:
+    """:func:`evaluate_predictor` with the constant-depth baseline beside it (:func:`evaluate_image_with_baseline`)."""
+    per_image = []
+    for image, gt in samples:
+        inv_depth = np.asarray(predict(image), dtype=np.float64)
+        with np.errstate(divide="ignore"):
+            per_image.append(evaluate_image_with_baseline(gt, 1.0 / inv_depth, protocol=protocol))
+    valid = [p for p in per_image if p is not None]
+    return DepthEvaluation(DepthMetrics.mean(m for m, _ in valid), DepthMetrics.mean(c for _, c in valid), per_image)
 
 
 def kitti_object_samples(folder: str | os.PathLike, camera: int = 2) -> Iterable[tuple[np.ndarray, np.ndarray]]:

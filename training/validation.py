@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from training.depth_eval import DepthMetrics, evaluate_image
+from training.depth_eval import DepthMetrics, evaluate_image_with_baseline
 from training.losses import normalize_inverse_depth
 from training.model import LossConfig, PoseStrategy
 from training.nets.depth import DepthNet, normalize_input
@@ -111,7 +111,8 @@ def triplet_poses(strategy: PoseStrategy, images: torch.Tensor, inv_depth: torch
 @torch.no_grad()
 def validate(depth_net: DepthNet, strategy: PoseStrategy, vset: ValidationSet, loss: LossConfig,
              device: torch.device) -> dict[str, float]:
-    """``depth/<metric>`` (mean over frames), ``snippet_ate_5frame`` and ``snippet_ate_5frame_std``
+    """``depth/<metric>`` (mean over frames), ``depth_constant/<metric>`` (a constant depth on the same
+    pixels, the baseline the depth must beat), ``snippet_ate_5frame`` and ``snippet_ate_5frame_std``
     (mean and population std over the 5-frame snippets, metres after per-snippet scaling)."""
     was_training = depth_net.training
     depth_net.eval()
@@ -119,9 +120,10 @@ def validate(depth_net: DepthNet, strategy: PoseStrategy, vset: ValidationSet, l
     try:
         images = torch.from_numpy(vset.images).permute(0, 3, 1, 2).float().div(255.0).to(device)
         inv = torch.cat([depth_net(normalize_input(images[i : i + 8]))[0] for i in range(0, len(images), 8)])
-        per_frame = [evaluate_image(gt, 1.0 / d, protocol="eigen")
-                     for gt, d in zip(vset.depth, inv[:, 0].cpu().double().numpy(), strict=True)]
-        metrics = {f"depth/{k}": v for k, v in DepthMetrics.mean(m for m in per_frame if m is not None).to_dict().items()}
+        per_frame = [p for gt, d in zip(vset.depth, inv[:, 0].cpu().double().numpy(), strict=True)
+                     if (p := evaluate_image_with_baseline(gt, 1.0 / d, protocol="eigen")) is not None]
+        metrics = {f"depth/{k}": v for k, v in DepthMetrics.mean(m for m, _ in per_frame).to_dict().items()}
+        metrics.update({f"depth_constant/{k}": v for k, v in DepthMetrics.mean(c for _, c in per_frame).to_dict().items()})
         snippets = chain_snippets(triplet_poses(strategy, images, inv, vset.K, loss), vset.gt.frame_ids)
         ate = snippet_ate_of_snippets(vset.gt, snippets)
         metrics["snippet_ate_5frame"] = ate.mean

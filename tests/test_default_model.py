@@ -11,7 +11,7 @@ import onnxruntime as ort
 import pytest
 
 from tests.conftest import shared_path
-from training.config import load_train_config
+from training.config import TrainConfig, load_train_config
 from training.depth_eval import evaluate_predictor, odometry_samples
 from training.depth_predict import onnx_predictor
 from vo.config import config_to_dict
@@ -48,6 +48,12 @@ def test_the_model_is_shipped_small_and_documented() -> None:
     stage1 = load_train_config(configs / "default_model.yaml", [])
     stage2 = load_train_config(configs / "default_model_finetune.yaml", [])
     expected = json.loads(json.dumps(config_to_dict(stage2)))
+    # Sections added to the training config after the model was trained (photometric augmentation,
+    # the data mix) must be at their defaults in the recipe, and those defaults change nothing.
+    defaults = json.loads(json.dumps(config_to_dict(TrainConfig())))
+    for section in sorted(set(expected) - set(config)):
+        assert expected.pop(section) == defaults[section], section
+    assert not stage2.augment.enabled and not stage2.mix.source
     init = Path(config["model"].pop("init_checkpoint"))
     assert init.name == Path(expected["model"].pop("init_checkpoint")).name == f"step_{stage1.schedule.steps:08d}.pt"
     assert config == expected

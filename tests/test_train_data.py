@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from tests.conftest import shared_path
 from training.data import (
@@ -175,3 +176,89 @@ def test_cityscapes_reader_on_a_fake_layout(tmp_path: Path) -> None:
     _fake_cityscapes(bare, with_camera=False)
     with pytest.raises(DataError, match="no aachen_000007_\\*_camera.json"):
         cityscapes_clips(bare, "train")
+
+
+RAW_DRIVE = "2011_09_26_drive_0095_sync"
+#: P_rect_02 of ../shared/data/kitti_raw's calibration, already rescaled to the stored 621x187 frames.
+RAW_K = np.array([[360.7688, 0.0, 304.5297], [0.0, 360.7688, 86.177], [0.0, 0.0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def shared_raw_clip() -> Clip:
+    clips = kitti_raw_clips(shared_path("kitti_raw"), shared_path("splits", "eigen_test_files.txt"), cameras=(2,))
+    assert [c.name for c in clips] == [f"kitti_raw/{RAW_DRIVE}/image_02"]  # not an Eigen test drive
+    return clips[0]
+
+
+def test_the_shared_raw_drive_is_read_with_its_intrinsics(shared_raw_clip: Clip, tmp_path: Path) -> None:
+    """The real KITTI raw drive: 268 colour frames at 621x187, K = P_rect_02 at that size, and at the
+    training size u' = (u + 0.5) s - 0.5 with s = 208/621 across, 64/187 down; its triplets feed a step."""
+    from training.model import LossConfig, build_strategy, compute_losses
+    from training.nets import DepthNet, PoseNet
+
+    clip = shared_raw_clip
+    assert len(clip) == 268
+    first, last = clip.load(0), clip.load(267)
+    assert first.shape == last.shape == (187, 621, 3) and first.dtype == np.uint8
+    assert np.ptp(first.reshape(-1, 3).mean(0)) > 1.0  # colour, not three equal channels
+    np.testing.assert_allclose(clip.K, RAW_K, atol=1e-9)
+
+    prepare_cache([clip], tmp_path / "cache", size_hw=(64, 208), progress=False)
+    dataset = TripletDataset(tmp_path / "cache")
+    sx, sy = 208 / 621, 64 / 187
+    expected = np.array([[360.7688 * sx, 0.0, (304.5297 + 0.5) * sx - 0.5],
+                         [0.0, 360.7688 * sy, (86.177 + 0.5) * sy - 0.5], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(dataset.clips[0].K, expected, rtol=1e-12)
+    assert dataset.clips[0].K[0, 0] == pytest.approx(120.84, abs=0.01)
+    kept = len(dataset.clips[0].frame_paths)
+    assert 200 <= kept <= 268 and len(dataset) == kept - 2  # the car drives: few frames are static
+
+    torch.manual_seed(0)
+    depth_net, pose_net = DepthNet(width=0.125), PoseNet(width=0.25)
+    strategy = build_strategy("posecnn", pose_net=pose_net)
+    optimizer = torch.optim.Adam([*depth_net.parameters(), *pose_net.parameters()], lr=1e-3)
+    batch = dataset.batch([0, len(dataset) // 2], [False, True])
+    before = [p.detach().clone() for p in depth_net.parameters()]
+    out = compute_losses(batch, depth_net, strategy, LossConfig())
+    optimizer.zero_grad()
+    out.total.backward()
+    optimizer.step()
+    assert torch.isfinite(out.total) and 0.05 < float(out.photometric.detach()) < 5.0
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in depth_net.parameters())
+    assert sum(float((p - b).abs().sum()) for p, b in zip(depth_net.parameters(), before, strict=True)) > 0
+
+
+def test_mixed_triplets_repeat_the_smaller_source(synth_root: Path, tmp_path: Path) -> None:
+    from training.data import MixedTripletDataset
+
+    clip, _ = _clip_with_duplicates(synth_root)
+    seq = KittiOdometrySequence(synth_root, "50", camera=2)
+    frames = [seq[i].image for i in range(12)]
+    prepare_cache([Clip("test/all", 12, lambda i: frames[i], seq.K)], tmp_path / "a", size_hw=(32, 104), progress=False)
+    prepare_cache([clip], tmp_path / "b", size_hw=(32, 104), progress=False)
+    primary, secondary = TripletDataset(tmp_path / "a"), TripletDataset(tmp_path / "b")
+    assert (len(primary), len(secondary)) == (10, 3)
+    mixed = MixedTripletDataset(primary, secondary, share=0.5)
+    assert mixed.repeats == 3 and len(mixed) == 19 and mixed.share == pytest.approx(9 / 19)
+    for virtual, real in ((10, 0), (12, 2), (13, 0), (18, 2)):
+        np.testing.assert_array_equal(mixed.load(virtual)[0], secondary.load(real)[0])
+    np.testing.assert_array_equal(mixed.load(9)[0], primary.load(9)[0])
+    assert tuple(mixed.batch([0, 15], [False, True]).images.shape) == (2, 3, 3, 32, 104)
+    assert MixedTripletDataset(primary, secondary, share=0.05).repeats == 1  # at least once
+    with pytest.raises(IndexError):
+        mixed.load(19)
+
+
+def test_mix_config_names_its_own_keys(tmp_path: Path) -> None:
+    from training.config import load_train_config
+    from training.data.build import mix_data_config
+
+    cfg = load_train_config(None, ["data.height=64", "data.width=208", "mix.source=kitti_raw", "mix.root=/raw",
+                                   "mix.eigen_test_split=/split.txt", "mix.share=0.3"])
+    mixed = mix_data_config(cfg.data, cfg.mix)
+    assert (mixed.source, mixed.root, mixed.cameras, mixed.height, mixed.width) == ("kitti_raw", "/raw", (2,), 64, 208)
+    assert mix_data_config(cfg.data, load_train_config(None, []).mix) is None
+    with pytest.raises(ConfigError, match=r"mix.source=kitti_raw needs mix.eigen_test_split"):
+        mix_data_config(cfg.data, load_train_config(None, ["mix.source=kitti_raw", "mix.root=/raw", "mix.share=0.3"]).mix)
+    with pytest.raises(ConfigError, match="mix.share must be in"):
+        load_train_config(None, ["mix.source=kitti_raw", "mix.share=0"])

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import yaml
 
+from training.augment import AugmentConfig
 from training.ddvo import DdvoTorchConfig
 from training.model import LossConfig
 from vo.config import load_config
@@ -41,6 +42,27 @@ class DataConfig:
     flip: bool = True  # random horizontal flip of whole triplets (cx adjusted)
     val_sequence: str = ""  # held-out synthetic id (50..99, not in sequences) for validation; empty = none (see validation_root)
     val_frames: int = 40  # frames of the validation world (N - 4 five-frame snippets)
+
+
+@dataclass(frozen=True)
+class MixConfig:
+    """A second source of clips mixed into every epoch, e.g. real video beside synthetic worlds.
+
+    It is prepared like ``data`` (same size, static-frame removal and flip) into its own cache, and
+    its triplets are repeated so that about ``share`` of the samples of an epoch come from it.
+    """
+
+    source: str = ""  # "" = no mix | kitti_raw | kitti_odometry | synthetic | cityscapes | prepared
+    root: str = ""  # its dataset root (as data.root)
+    sequences: tuple[str, ...] = ()  # kitti_odometry / synthetic ids (as data.sequences; empty = the source's default)
+    cameras: tuple[int, ...] = (2,)  # its cameras, each a monocular clip
+    eigen_test_split: str = ""  # kitti_raw: the Eigen test list whose drives are excluded (required for kitti_raw)
+    cache_dir: str = ""  # prepared: its cache; otherwise empty = $VO_CACHE_DIR/prepared/<source>-<settings hash>
+    share: float = 0.0  # target fraction of the samples drawn from this source (its triplets repeated to reach it)
+
+    def __post_init__(self) -> None:
+        if self.source and not 0.0 < self.share < 1.0:
+            raise ValueError(f"mix.share must be in (0, 1) when mix.source is set, got {self.share}")
 
 
 @dataclass(frozen=True)
@@ -120,6 +142,8 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     guards: GuardConfig = field(default_factory=GuardConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    mix: MixConfig = field(default_factory=MixConfig)
 
 
 def load_train_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None,

@@ -77,8 +77,10 @@ class PoseStrategy(nn.Module):
     """Base class: ``forward(images, K, inv_depth_ref) -> T_src_ref`` (B, 2, 4, 4).
 
     ``images`` (B, 3, 3, H, W) RGB in [0, 1], ``K`` (B, 3, 3) at (H, W), ``inv_depth_ref``
-    (B, 1, H, W) the (normalised) finest inverse depth of I2. ``pose_net`` is the Pose-CNN or
-    None; :meth:`trainable_parameters` are what the optimiser updates besides the Depth-CNN.
+    (B, 1, H, W) the (normalised) finest inverse depth of I2; ``net_images`` (optional keyword) the
+    Pose-CNN's input when it is augmented (DDVO always aligns ``images``, the frames the loss
+    compares). ``pose_net`` is the Pose-CNN or None; :meth:`trainable_parameters` are what the
+    optimiser updates besides the Depth-CNN.
     """
 
     name = ""
@@ -105,8 +107,8 @@ class PoseCnnStrategy(PoseStrategy):
     def __init__(self, pose_net: PoseNet) -> None:
         super().__init__(pose_net)
 
-    def forward(self, images: Tensor, K: Tensor, inv_depth_ref: Tensor) -> Tensor:
-        return _pose_cnn_poses(self.pose_net, images)
+    def forward(self, images: Tensor, K: Tensor, inv_depth_ref: Tensor, net_images: Tensor | None = None) -> Tensor:
+        return _pose_cnn_poses(self.pose_net, images if net_images is None else net_images)
 
 
 def _ddvo_pairs(images: Tensor, K: Tensor, inv_depth_ref: Tensor, config: DdvoTorchConfig,
@@ -130,7 +132,7 @@ class DdvoStrategy(PoseStrategy):
         super().__init__(None)
         self.config = DdvoTorchConfig() if config is None else config
 
-    def forward(self, images: Tensor, K: Tensor, inv_depth_ref: Tensor) -> Tensor:
+    def forward(self, images: Tensor, K: Tensor, inv_depth_ref: Tensor, net_images: Tensor | None = None) -> Tensor:
         return _ddvo_pairs(images, K, inv_depth_ref, self.config, None)
 
 
@@ -149,9 +151,9 @@ class HybridStrategy(PoseStrategy):
         self.pose_net.eval()
         return self
 
-    def forward(self, images: Tensor, K: Tensor, inv_depth_ref: Tensor) -> Tensor:
+    def forward(self, images: Tensor, K: Tensor, inv_depth_ref: Tensor, net_images: Tensor | None = None) -> Tensor:
         with torch.no_grad():
-            T_init = _pose_cnn_poses(self.pose_net, images)
+            T_init = _pose_cnn_poses(self.pose_net, images if net_images is None else net_images)
         return _ddvo_pairs(images, K, inv_depth_ref, self.config, T_init)
 
 
@@ -203,7 +205,8 @@ def compute_losses(batch: TripletBatch, depth_net: nn.Module, strategy: PoseStra
 
     ``depth_net`` is a :class:`~training.nets.depth.DepthNet` (or any module with its interface:
     normalised (N, 3, H, W) in, a list of inverse-depth scales out); ``strategy`` gives the poses
-    from the normalised (when ``cfg.normalize``) finest inverse depth of I2.
+    from the normalised (when ``cfg.normalize``) finest inverse depth of I2. The networks see
+    ``batch.network_images`` (augmented, when the trainer augments), the losses ``batch.images``.
 
     ``total = sum_k appearance_k + smoothness_weight * sum_s smoothness_s`` ; terms are named
     ``photometric/s{k}`` (k = 0 finest) and ``smoothness/s{s}``. ``scale_anchor`` (not in the
@@ -211,9 +214,10 @@ def compute_losses(batch: TripletBatch, depth_net: nn.Module, strategy: PoseStra
     """
     images, K = batch.images, batch.K
     B, F, C, H, W = images.shape
-    raw = predict_triplet_inverse_depth(depth_net, images, cfg.num_scales)
+    raw = predict_triplet_inverse_depth(depth_net, batch.network_images, cfg.num_scales)
     inv_depth = normalize_inverse_depth(raw, cfg.normalization) if cfg.normalize else raw
-    T_src_ref = strategy(images, K, inv_depth[0][:, REFERENCE])
+    augmented = {} if batch.net_images is None else {"net_images": batch.net_images}
+    T_src_ref = strategy(images, K, inv_depth[0][:, REFERENCE], **augmented)
     T_ref_src = se3_inverse(T_src_ref)
 
     flat = images.reshape(B * F, C, H, W)

@@ -3,7 +3,10 @@
 Per step (paper section 4, eq. 15): ``compute_losses`` (Depth-CNN, normalisation, pose strategy,
 bidirectional appearance + smoothness), plus the scale anchor (``optim.scale_anchor_weight``, not
 in the paper), guards (NaN/Inf names the term; depth collapse; sigmoid saturation), backward, Adam. Logged per step to ``OUT/train_log.csv`` and TensorBoard (``OUT/tb``): every loss term and
-the mean raw inverse depth (the scale curve of the paper's Fig. 3).
+the mean raw inverse depth (the scale curve of the paper's Fig. 3). With ``augment.enabled`` the
+networks see photometrically augmented frames and the loss the original ones
+(:mod:`training.augment`); with ``mix.source`` a second data source is repeated into every epoch
+(:class:`training.data.MixedTripletDataset`).
 
 Reproducible and resumable: the data order of epoch ``e`` is a pure function of ``(seed, e)``
 (:func:`training.data.epoch_order`) and the position inside it follows from the step, so a
@@ -35,6 +38,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from training.augment import augment_batch, augmentation_rng
 from training.checkpoint import (
     capture_rng_state,
     checkpoint_name,
@@ -45,8 +49,14 @@ from training.checkpoint import (
     step_checkpoints,
 )
 from training.config import TrainConfig
-from training.data import TripletDataset, epoch_order, shard
-from training.data.build import cache_dir_for, check_data_config, prepare_from_config, validation_root
+from training.data import MixedTripletDataset, TripletDataset, epoch_order, shard
+from training.data.build import (
+    cache_dir_for,
+    check_data_config,
+    mix_data_config,
+    prepare_from_config,
+    validation_root,
+)
 from training.distributed import (
     DistContext,
     all_gather_strings,
@@ -87,6 +97,7 @@ class TrainSummary:
     last: dict[str, float] = field(default_factory=dict)
     validation: dict[str, float] = field(default_factory=dict)
     weight_digests: list[str] = field(default_factory=list)
+    time_limited: bool = False  # stopped by ``time_limit_s`` before the configured steps (resume to go on)
 
 
 def seed_everything(seed: int) -> None:
@@ -110,6 +121,7 @@ def configure_determinism(enabled: bool, device: torch.device) -> None:
 def check_config(cfg: TrainConfig) -> None:
     """Refuse combinations that cannot train, before any data is prepared (data keys: ``check_data_config``)."""
     check_data_config(cfg.data)
+    mix_data_config(cfg.data, cfg.mix)
     if cfg.model.pose == "hybrid" and not cfg.model.init_checkpoint:
         raise ConfigError("model.pose=hybrid starts from a trained Pose-CNN: set model.init_checkpoint to a posecnn checkpoint")
     if cfg.model.init_checkpoint and not Path(cfg.model.init_checkpoint).is_file():
@@ -159,8 +171,8 @@ def weights_digest(depth_net: nn.Module, strategy: PoseStrategy) -> str:
 
 
 @torch.no_grad()
-def evaluate_loss(depth_net: DepthNet, strategy: PoseStrategy, dataset: TripletDataset, loss: LossConfig,
-                  device: torch.device, batch_size: int = 4) -> dict[str, float]:
+def evaluate_loss(depth_net: DepthNet, strategy: PoseStrategy, dataset: TripletDataset | MixedTripletDataset,
+                  loss: LossConfig, device: torch.device, batch_size: int = 4) -> dict[str, float]:
     """Mean ``total``, ``photometric`` and ``smoothness`` over every triplet of ``dataset`` (no flip)."""
     was_training = depth_net.training
     depth_net.eval()
@@ -233,17 +245,31 @@ class RunLogger:
         self.writer.close()
 
 
-def _prepare_data(cfg: TrainConfig, ctx: DistContext, progress: bool) -> TripletDataset:
+def _prepared_set(data, ctx: DistContext, progress: bool) -> TripletDataset:
     if ctx.is_main:
-        cache = prepare_from_config(cfg.data, progress=progress)
+        cache = prepare_from_config(data, progress=progress)
     barrier(ctx)
     if not ctx.is_main:
-        cache = cache_dir_for(cfg.data)
+        cache = cache_dir_for(data)
     dataset = TripletDataset(cache)
-    if dataset.size_hw != (cfg.data.height, cfg.data.width):
+    if dataset.size_hw != (data.height, data.width):
         raise DataError(f"{cache}: triplets are {dataset.size_hw[1]}x{dataset.size_hw[0]}, the config asks for "
-                        f"{cfg.data.width}x{cfg.data.height}")
+                        f"{data.width}x{data.height}")
     return dataset
+
+
+def _prepare_data(cfg: TrainConfig, ctx: DistContext, progress: bool) -> TripletDataset | MixedTripletDataset:
+    """The training triplets: ``data``'s, with ``mix``'s repeated into them when a mix is configured."""
+    dataset = _prepared_set(cfg.data, ctx, progress)
+    mixed_data = mix_data_config(cfg.data, cfg.mix)
+    if mixed_data is None:
+        return dataset
+    mixed = MixedTripletDataset(dataset, _prepared_set(mixed_data, ctx, progress), cfg.mix.share)
+    if ctx.is_main:
+        log.info("mix: %d %s triplets x %d beside %d %s triplets: %.1f %% of the samples (mix.share %.2f)",
+                 len(mixed.secondary), cfg.mix.source, mixed.repeats, len(dataset), cfg.data.source,
+                 100 * mixed.share, cfg.mix.share)
+    return mixed
 
 
 def _checkpoint_payload(cfg: TrainConfig, depth_net: DepthNet, strategy: PoseStrategy, optimizer: torch.optim.Optimizer,
@@ -270,13 +296,17 @@ def _checkpoint_payload(cfg: TrainConfig, depth_net: DepthNet, strategy: PoseStr
     }
 
 
-def train(cfg: TrainConfig, out_dir: str | os.PathLike, *, resume: bool = False, progress: bool = True) -> TrainSummary:
+def train(cfg: TrainConfig, out_dir: str | os.PathLike, *, resume: bool = False, progress: bool = True,
+          time_limit_s: float | None = None) -> TrainSummary:
     """Train as ``cfg`` says, writing logs and checkpoints into ``out_dir``.
 
     Args:
         resume: continue from the newest ``OUT/checkpoints/step_*.pt``; without it, a folder that
             already holds checkpoints is refused (nothing is overwritten).
         progress: show a tqdm bar (rank 0).
+        time_limit_s: stop after the first step that ends this many seconds after the loop started,
+            with a checkpoint of that step (a later ``resume`` goes on to ``schedule.steps``);
+            single-process runs only. None: no limit.
 
     Raises:
         NonFiniteLossError, DepthCollapseError, DepthSaturationError: the guards (the last checkpoint
@@ -285,12 +315,15 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, *, resume: bool = False,
     out_dir = Path(out_dir)
     ctx = init_distributed(cfg.schedule.device)
     try:
-        return _train(cfg, out_dir, ctx, resume=resume, progress=progress)
+        if time_limit_s is not None and ctx.distributed:
+            raise ConfigError("a time limit stops ranks at different steps; use schedule.steps in distributed runs")
+        return _train(cfg, out_dir, ctx, resume=resume, progress=progress, time_limit_s=time_limit_s)
     finally:
         shutdown(ctx)
 
 
-def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, progress: bool) -> TrainSummary:
+def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, progress: bool,
+           time_limit_s: float | None = None) -> TrainSummary:
     s = cfg.schedule
     check_config(cfg)
     configure_determinism(s.deterministic, ctx.device)
@@ -360,12 +393,14 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
     bar = tqdm(total=total_steps, initial=step, desc=f"train {cfg.model.pose}", unit="step",
                disable=not (progress and ctx.is_main))
     started = time.perf_counter()
+    out_of_time = False
     try:
-        while step < total_steps:
+        while step < total_steps and not out_of_time:
             epoch, in_epoch = divmod(step, steps_per_epoch)
             order, flips = epoch_order(len(dataset), s.seed, epoch, flip=cfg.data.flip)
             part = shard(in_epoch * global_batch, s.batch_size, ctx.rank)
-            batch = dataset.batch(order[part], flips[part]).to(ctx.device)
+            batch = augment_batch(dataset.batch(order[part], flips[part]), cfg.augment,
+                                  augmentation_rng(s.seed, step, ctx.rank)).to(ctx.device)
             out = compute_losses(batch, depth_model, strategy_model, cfg.loss)
             objective = out.total
             terms = {**out.terms, "photometric": out.photometric, "smoothness": out.smoothness, "total": out.total}
@@ -399,7 +434,9 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
             bar.set_postfix(loss=f"{last['total']:.4f}", inv_depth=f"{mean_inv_depth:.3f}")
             collapse.update(step, mean_inv_depth)
             saturation.update(step, mean_inv_depth, inv_depth_std)
-            if ctx.is_main and (step % s.checkpoint_every == 0 or step == total_steps):
+            out_of_time = time_limit_s is not None and step < total_steps and \
+                time.perf_counter() - started >= time_limit_s
+            if ctx.is_main and (step % s.checkpoint_every == 0 or step == total_steps or out_of_time):
                 payload = _checkpoint_payload(cfg, depth_net, strategy, optimizer, step, steps_per_epoch,
                                               global_batch, len(dataset), collapse, saturation)
                 save_checkpoint(ckpt_dir / checkpoint_name(step), payload)
@@ -417,9 +454,9 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
     if len(set(digests)) > 1:
         raise TrainingError(f"the {ctx.world_size} ranks ended with different weights (digests {digests})")
     final = step_checkpoints(ckpt_dir)[-1][1] if ctx.is_main and step_checkpoints(ckpt_dir) else None
-    summary = TrainSummary(out_dir, step, final, last, validation, digests)
+    summary = TrainSummary(out_dir, step, final, last, validation, digests, time_limited=out_of_time)
     if ctx.is_main:
         doc = {"steps": step, "world_size": ctx.world_size, "checkpoint": str(final) if final else None,
-               "last": last, "validation": validation, "weight_digests": digests}
+               "last": last, "validation": validation, "weight_digests": digests, "time_limited": out_of_time}
         atomic_write_text(out_dir / "summary.json", json.dumps(doc, indent=2))
     return summary

@@ -8,11 +8,12 @@ from training.data.clips import (
     read_eigen_test_drives,
     synthetic_clips,
 )
-from training.data.dataset import TripletDataset, epoch_order, flip_triplet, shard
+from training.data.dataset import MixedTripletDataset, TripletDataset, epoch_order, flip_triplet, shard
 from training.data.prepare import mean_flow_magnitude, moving_frames, prepare_cache, read_cache
 
 __all__ = [
     "Clip",
+    "MixedTripletDataset",
     "TripletDataset",
     "cityscapes_clips",
     "epoch_order",

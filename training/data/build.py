@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -54,27 +55,46 @@ _REQUIRED_KEYS = {
 }
 
 
-def check_data_config(data, *, config: str = "training/configs/posecnn.yaml", command: str = "vo-train") -> None:
+def check_data_config(data, *, config: str = "training/configs/posecnn.yaml", command: str = "vo-train",
+                      section: str = "data") -> None:
     """Refuse a ``DataConfig`` whose source lacks the keys it needs, before anything is read or written.
 
     The message names every missing key, shows the override that sets it, and a synthetic-data
-    command that needs no dataset (``config`` and ``command``: the YAML and the command the user ran).
+    command that needs no dataset (``config`` and ``command``: the YAML and the command the user ran;
+    ``section``: the config section the keys are in, ``data`` or ``mix``).
     """
     if data.source not in _REQUIRED_KEYS:
-        raise ConfigError(f"data.source={data.source!r} is not one of {', '.join(_REQUIRED_KEYS)}")
+        raise ConfigError(f"{section}.source={data.source!r} is not one of {', '.join(_REQUIRED_KEYS)}")
     missing = [(key, what) for key, what in _REQUIRED_KEYS[data.source] if not getattr(data, key)]
     if not missing:
         return
-    needs = " and ".join(f"data.{key} ({what})" for key, what in missing)
-    example = " ".join(f"data.{key}=/path/to/{'eigen_test_files.txt' if key == 'eigen_test_split' else data.source}"
+    needs = " and ".join(f"{section}.{key} ({what})" for key, what in missing)
+    example = " ".join(f"{section}.{key}=/path/to/{'eigen_test_files.txt' if key == 'eigen_test_split' else data.source}"
                        for key, _ in missing)
     raise ConfigError(
-        f"data.source={data.source} needs {needs}, which {'is' if len(missing) == 1 else 'are'} not set; add "
+        f"{section}.source={data.source} needs {needs}, which {'is' if len(missing) == 1 else 'are'} not set; add "
         f"{'it as an override' if len(missing) == 1 else 'them as overrides'}, e.g. {command} --config {config} {example}. "
         f"Without a dataset, train on rendered synthetic worlds instead (docs/training.md, Quick start): "
         f"vo-train --config {config} --out runs/synthetic_{Path(config).stem} {SYNTHETIC_OVERRIDES}"
         f"{' data.root=' if data.root else ''}"
     )
+
+
+def mix_data_config(data, mix):
+    """The ``DataConfig`` of the mixed-in source ``mix`` (a ``MixConfig``): its own source keys with
+    ``data``'s size and preparation settings; None when ``mix.source`` is empty.
+
+    Raises:
+        ConfigError: the mix lacks a key its source needs (named as ``mix.<key>``).
+    """
+    if not mix.source:
+        return None
+    sequences = mix.sequences if mix.sequences or mix.source != "synthetic" else type(data)().sequences
+    mixed = dataclasses.replace(data, source=mix.source, root=mix.root, sequences=tuple(sequences),
+                                cameras=tuple(mix.cameras), eigen_test_split=mix.eigen_test_split,
+                                cache_dir=mix.cache_dir, val_sequence="")
+    check_data_config(mixed, section="mix")
+    return mixed
 
 
 def clips_from_config(data) -> list[Clip]:

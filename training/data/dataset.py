@@ -1,4 +1,4 @@
-"""Triplets from a prepared cache, horizontal-flip augmentation and the seeded data order.
+"""Triplets from a prepared cache (or a weighted mix of two), horizontal flips and the seeded data order.
 
 The data order of epoch ``e`` is a pure function of ``(seed, e)``: a permutation of the triplets
 and one flip decision per triplet. A trainer that saves ``(epoch, position)`` therefore resumes
@@ -59,9 +59,57 @@ class TripletDataset:
     def batch(self, indices: Sequence[int], flips: Sequence[bool]) -> TripletBatch:
         """A ``TripletBatch`` (images (B, 3, 3, H, W) float32 in [0, 1], K (B, 3, 3) float32)."""
         loaded = [self.load(int(i), flip=bool(f)) for i, f in zip(indices, flips, strict=True)]
-        images = np.stack([im for im, _ in loaded]).transpose(0, 1, 4, 2, 3)
-        K = np.stack([k for _, k in loaded])
-        return TripletBatch(
-            images=torch.from_numpy(images.astype(np.float32) / 255.0),
-            K=torch.from_numpy(K.astype(np.float32)),
-        )
+        return _stack(loaded)
+
+
+def _stack(loaded: list[tuple[np.ndarray, np.ndarray]]) -> TripletBatch:
+    images = np.stack([im for im, _ in loaded]).transpose(0, 1, 4, 2, 3)
+    K = np.stack([k for _, k in loaded])
+    return TripletBatch(
+        images=torch.from_numpy(images.astype(np.float32) / 255.0),
+        K=torch.from_numpy(K.astype(np.float32)),
+    )
+
+
+class MixedTripletDataset:
+    """Two triplet sets as one, the second repeated so that it makes about ``share`` of the samples.
+
+    Index ``i < len(primary)`` is the primary's triplet ``i``; the rest are the secondary's triplets,
+    each ``repeats`` times. The data order stays a pure function of ``(seed, epoch)`` over this
+    virtual length, so resumes and distributed shards work as with one set; each repeat of a
+    secondary triplet gets its own flip draw.
+    """
+
+    def __init__(self, primary: TripletDataset, secondary: TripletDataset, share: float) -> None:
+        if primary.size_hw != secondary.size_hw:
+            raise ValueError(f"mixed triplet sets must have one size, got {primary.size_hw} and {secondary.size_hw}")
+        if not 0.0 < share < 1.0:
+            raise ValueError(f"share must be in (0, 1), got {share}")
+        self.primary, self.secondary = primary, secondary
+        self.size_hw = primary.size_hw
+        self.repeats = max(1, round(share * len(primary) / ((1.0 - share) * len(secondary))))
+
+    @property
+    def share(self) -> float:
+        """The fraction of samples that come from the secondary set (``share`` after rounding the repeats)."""
+        return self.repeats * len(self.secondary) / len(self)
+
+    def __len__(self) -> int:
+        return len(self.primary) + self.repeats * len(self.secondary)
+
+    def _locate(self, index: int) -> tuple[TripletDataset, int]:
+        if not 0 <= index < len(self):
+            raise IndexError(f"triplet {index} of {len(self)}")
+        if index < len(self.primary):
+            return self.primary, index
+        return self.secondary, (index - len(self.primary)) % len(self.secondary)
+
+    def load(self, index: int, *, flip: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Frames (3, H, W, 3) uint8 and K (3, 3) of virtual triplet ``index``."""
+        dataset, i = self._locate(index)
+        return dataset.load(i, flip=flip)
+
+    def batch(self, indices: Sequence[int], flips: Sequence[bool]) -> TripletBatch:
+        """A ``TripletBatch`` of virtual triplets, as :meth:`TripletDataset.batch`."""
+        loaded = [self.load(int(i), flip=bool(f)) for i, f in zip(indices, flips, strict=True)]
+        return _stack(loaded)

@@ -218,7 +218,8 @@ def format_table(rows: list[dict], stat: str = "") -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
+    """This script's options (tools/bench.py parses its settings with them too)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--widths", type=float, nargs="+", default=[1.0, 0.5, 0.25],
@@ -238,7 +239,11 @@ def main() -> None:
                    help="int8 activation range calibration (default percentile)")
     p.add_argument("--onnx", type=Path, help="measure the int8 schemes of this exported fp32 model instead")
     p.add_argument("--json", type=Path, help="write the table (and profiles) to this JSON file")
-    args = p.parse_args()
+    return p
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     logging.basicConfig(level=logging.WARNING)
     cpu = read_cpu_info()
     print(describe_cpu(cpu))

@@ -104,8 +104,11 @@ def run_dvo(pair: dict, config: DvoConfig) -> np.ndarray:
     return ref.track(to_gray(pair["cur_rgb"])).T_cur_ref
 
 
-def bench(name: str, pairs: list[dict], repeats: int, config: DvoConfig, sweep: tuple[float, ...] = ()) -> None:
-    """Interleaved per pair: DVO, then each Open3D setting (so load changes hit all alike)."""
+def measure(pairs: list[dict], repeats: int, config: DvoConfig,
+            sweep: tuple[float, ...] = ()) -> dict[str, list[tuple[float, float, float, float]]]:
+    """Per method, one ``(wall ms, cpu ms, t_err m, r_err deg)`` per pair it ran on (Open3D skips
+    pairs without the current depth). Interleaved per pair: DVO, then each Open3D setting (so load
+    changes hit all alike)."""
     settings = {key: (iters, None) for key, iters in O3D_SETTINGS.items()}
     for ddm in sweep:
         settings[f"o3d (20,10,5) gate {ddm:g} m"] = ((20, 10, 5), ddm)
@@ -120,24 +123,50 @@ def bench(name: str, pairs: list[dict], repeats: int, config: DvoConfig, sweep: 
                 pair["ref_rgb"], pair["ref_depth"], pair["cur_rgb"], pair["cur_depth"], pair["K"],
                 pair["depth_max"], iters, depth_diff_max=pair["depth_diff_max"] if ddm is None else ddm), repeats)
             rows[key].append((ms, cpu, *pose_errors(T, pair["gt"])))
-    h, w = pairs[0]["ref_depth"].shape
-    print(f"\n== {name}: {len(pairs)} pairs at {w}x{h} ==")
-    print(f"{'method':28s} {'ms/pair':>8s} {'cpu ms':>7s} {'t_err mean (mm)':>16s} {'t_err max':>10s} "
-          f"{'r_err mean (deg)':>17s} {'r_err max':>10s}")
+    return rows
+
+
+def summarize(pairs: list[dict], rows: dict[str, list[tuple[float, float, float, float]]]) -> dict:
+    """Figures of :func:`measure`'s rows: per method the median ms per pair (wall, CPU) and the mean /
+    max translation (mm) and rotation (deg) errors; and, on the pairs every method ran on, each
+    Open3D setting's speed ratio to DVO (its median ms over DVO's) with DVO's errors on those pairs."""
+    methods = {}
     for key, vals in rows.items():
         if not vals:
             continue
         a = np.array(vals)
-        print(f"{key:28s} {np.median(a[:, 0]):8.2f} {np.median(a[:, 1]):7.2f} {1e3 * a[:, 2].mean():16.2f} "
-              f"{1e3 * a[:, 2].max():10.2f} {a[:, 3].mean():17.4f} {a[:, 3].max():10.4f}")
+        methods[key] = {"pairs": len(vals), "ms": float(np.median(a[:, 0])), "cpu_ms": float(np.median(a[:, 1])),
+                        "t_err_mean_mm": 1e3 * float(a[:, 2].mean()), "t_err_max_mm": 1e3 * float(a[:, 2].max()),
+                        "r_err_mean_deg": float(a[:, 3].mean()), "r_err_max_deg": float(a[:, 3].max())}
+    h, w = pairs[0]["ref_depth"].shape
+    out: dict = {"pairs": len(pairs), "size": f"{w}x{h}", "methods": methods, "ratios": {}}
     with_o3d = [i for i, p in enumerate(pairs) if p["cur_depth"] is not None]
     if not with_o3d:
-        return
-    dvo = np.array([rows["dvo"][i][:2] for i in with_o3d])
-    for key in settings:
+        return out
+    dvo = np.array([rows["dvo"][i] for i in with_o3d])
+    out["dvo_on_common_pairs"] = {"pairs": len(with_o3d), "t_err_mean_mm": 1e3 * float(dvo[:, 2].mean()),
+                                  "r_err_mean_deg": float(dvo[:, 3].mean())}
+    for key in methods:
+        if key == "dvo":
+            continue
         o3d = np.array([r[:2] for r in rows[key]])
-        print(f"speed ratio {key} / dvo (same pairs): wall {np.median(o3d[:, 0]) / np.median(dvo[:, 0]):.1f}x, "
-              f"cpu {np.median(o3d[:, 1]) / np.median(dvo[:, 1]):.1f}x")
+        out["ratios"][key] = {"wall": float(np.median(o3d[:, 0]) / np.median(dvo[:, 0])),
+                              "cpu": float(np.median(o3d[:, 1]) / np.median(dvo[:, 1]))}
+    return out
+
+
+def bench(name: str, pairs: list[dict], repeats: int, config: DvoConfig, sweep: tuple[float, ...] = ()) -> dict:
+    """Measure, print the table and the speed ratios, return :func:`summarize`'s figures."""
+    result = summarize(pairs, measure(pairs, repeats, config, sweep))
+    print(f"\n== {name}: {len(pairs)} pairs at {result['size']} ==")
+    print(f"{'method':28s} {'ms/pair':>8s} {'cpu ms':>7s} {'t_err mean (mm)':>16s} {'t_err max':>10s} "
+          f"{'r_err mean (deg)':>17s} {'r_err max':>10s}")
+    for key, m in result["methods"].items():
+        print(f"{key:28s} {m['ms']:8.2f} {m['cpu_ms']:7.2f} {m['t_err_mean_mm']:16.2f} "
+              f"{m['t_err_max_mm']:10.2f} {m['r_err_mean_deg']:17.4f} {m['r_err_max_deg']:10.4f}")
+    for key, ratio in result["ratios"].items():
+        print(f"speed ratio {key} / dvo (same pairs): wall {ratio['wall']:.1f}x, cpu {ratio['cpu']:.1f}x")
+    return result
 
 
 def profile(pair: dict, config: DvoConfig, repeats: int) -> None:

@@ -34,6 +34,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -83,28 +87,32 @@ def child(args: argparse.Namespace) -> None:
     print(json.dumps(out))
 
 
-def graph_scaling(frames: int, window: int) -> dict:
+def graph_scaling(frames: int, window: int, T_world_cam: np.ndarray | None = None) -> dict:
     """Online cost of :class:`vo.graph.PoseGraph` per frame, early vs late in one long run.
 
     The graph has the tracker's shape (a keyframe every 2nd frame, each frame measured against
-    its keyframe and the keyframe before it, noisy measurements, DVO-like information). Returns
-    the median process CPU ms per frame (``add_pose`` + ``add_between`` + ``update`` + reading the
-    newest estimate back) over frames ``window..2 window`` (the smoother's default window of 100
-    is full by then) and over the last ``window`` frames.
+    its keyframe and the keyframe before it, noisy measurements, DVO-like information). The true
+    poses are ``T_world_cam`` (its first ``frames``, e.g. a KITTI ground truth) or, without it, a
+    gentle constant-speed curve of 1 m per frame. Returns the median process CPU ms per frame
+    (``add_pose`` + ``add_between`` + ``update`` + reading the newest estimate back) over frames
+    ``window..2 window`` (the smoother's default window of 100 is full by then), over the last
+    ``window`` frames and over all frames, and the CPU ms of the final batch solve.
     """
     import numpy as np
 
     from vo.geometry import se3_exp, se3_inverse
     from vo.graph import PoseGraph
 
+    if T_world_cam is not None and len(T_world_cam) < frames:
+        raise ValueError(f"graph_scaling: {frames} frames asked for, the trajectory has {len(T_world_cam)}")
     rng = np.random.default_rng(0)
     graph = PoseGraph()
-    gt = [np.eye(4)]
+    gt = [np.eye(4)] if T_world_cam is None else list(se3_inverse(T_world_cam[0]) @ T_world_cam[:frames])
     info = np.diag([4e7, 4e7, 4e7, 1e7, 1e7, 1e7])
     keyframes = [0]
     cost = []
     for i in range(frames):
-        if i:
+        if i and T_world_cam is None:
             gt.append(gt[-1] @ se3_exp([0.0, 0.01, 0.0, 0.0, 0.0, 1.0]))
         c0 = time.process_time()
         graph.add_pose(i, gt[i] @ se3_exp(rng.normal(0, 1e-3, 6)) if i else gt[i])
@@ -119,7 +127,8 @@ def graph_scaling(frames: int, window: int) -> dict:
     graph.optimize()
     final = time.process_time() - c0
     return {"frames": frames, "first_ms": 1e3 * float(np.median(cost[window:2 * window])),
-            "last_ms": 1e3 * float(np.median(cost[-window:])), "final_batch_ms": 1e3 * final}
+            "last_ms": 1e3 * float(np.median(cost[-window:])), "median_ms": 1e3 * float(np.median(cost)),
+            "final_batch_ms": 1e3 * final}
 
 
 def measure(cache: Path, depth: str, frames: int, threads: int, graph: bool = True, tracemalloc: bool = False) -> dict:

@@ -1053,7 +1053,9 @@ def render_page(doc: dict) -> str:
         lines += [f"- **Measured on a shared machine**: other processes used up to {max(other, default=0.0):.2f} of "
                   f"{mach['cpu']['cores']} cores during a section (from /proc/stat minus this benchmark's own CPU "
                   "time; load average above). Timings are what the machine gave then; the ratios within one "
-                  "section are the comparable figures."]
+                  "section are the comparable figures. torch's multi-threaded figures (sections 3 and 5) suffer "
+                  "most: its OpenMP threads wait for each other while another process holds a core (`--threads 1` "
+                  "gives the single-core cost)."]
     lines += ["", "## Targets", ""]
     for t in doc.get("targets", []):
         lines.append(f"- **{t['status']}**: {t['target']}." + (f" {t['figures']}." if t.get("figures") else ""))

@@ -4,7 +4,8 @@
 
 Writes the finest-scale inverse depth network (dynamic batch, height and width; metadata per the
 project's depth-model contract), then checks it: onnx.checker, and onnxruntime against torch on
-random inputs at two sizes and on frames of --calib-frames (max abs difference under 1e-4). With
+random inputs at two sizes and on frames of --calib-frames (max abs difference under 1e-4, or under
+twice torch's own float32 rounding error, measured against float64, where that is larger). With
 --int8 / --fp16 it also writes MODEL.int8.onnx / MODEL.fp16.onnx beside it (int8 calibrated on
 the first --calib-count frames) and reports each file's size, speed (--threads, batch 1, at the
 training size) and depth change on the remaining frames (abs rel against the fp32 depth after
@@ -96,11 +97,12 @@ def main(argv: list[str] | None = None) -> int:
     frames = load_frames(args.calib_frames, (width, height), progress=not args.no_progress)
     checks = export_depth_onnx(loaded, args.out, opset=args.opset, real_images=frames.images[:PARITY_FRAMES])
     print(f"{args.out}: written and checked (onnx.checker full check; metadata; onnxruntime vs torch, "
-          f"tolerance {PARITY_TOLERANCE:.0e}; real images from {frames.source})")
+          f"tolerance {PARITY_TOLERANCE:.0e} or twice torch's float32 error; real images from {frames.source})")
     for check in checks:
         print(f"  {check.describe()}")
     report: dict[str, object] = {"model": str(args.out), "checkpoint": str(args.checkpoint),
-                                 "parity": [{"name": c.name, "shape": list(c.shape), "max_abs_diff": c.max_abs_diff}
+                                 "parity": [{"name": c.name, "shape": list(c.shape), "max_abs_diff": c.max_abs_diff,
+                                             "tolerance": c.tolerance}
                                             for c in checks]}
     if args.int8 or args.fp16:
         calib, held_out = frames.split(args.calib_count)

@@ -9,11 +9,13 @@ relative units. Batch, height and width are dynamic. It is written by the TorchS
 
 :func:`check_export` verifies a written file: ``onnx.checker``, the contract's names and metadata,
 and onnxruntime against torch on random inputs (at the training size with batch 2, and at a
-second size) and on real images, all within ``PARITY_TOLERANCE``.
+second size) and on real images, all within ``PARITY_TOLERANCE`` (or twice torch's own float32
+rounding error where that is larger, :class:`ParityCheck`).
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import os
@@ -115,6 +117,61 @@ def load_depth_net(path: str | os.PathLike, width: float | None = None) -> Loade
         git_revision=str(ckpt["git_revision"]),
         step=int(ckpt.get("step", -1)),
     )
+
+
+#: Prefix of the Depth-CNN's weights among the initialisers of a file written by :func:`build_depth_onnx`.
+_ONNX_WEIGHT_PREFIX = "net."
+
+
+def load_depth_net_from_onnx(path: str | os.PathLike) -> LoadedDepthNet:
+    """The Depth-CNN inside an ONNX file written by ``vo-export`` (e.g. the shipped ``vo/models/depth.onnx``).
+
+    The exporter keeps every weight as an initialiser named ``net.<state-dict key>`` (or an Identity
+    node of an identical one), so the torch network is rebuilt from them at the ``ddvo.width_multiplier`` of the metadata, then checked
+    against onnxruntime on a random input (:class:`ParityCheck`): a file whose graph is not
+    this network fails here rather than fine-tuning something else.
+
+    Raises:
+        ModelError: missing file or metadata, weights that do not fit ``DepthNet``, or a parity failure.
+    """
+    from onnx import numpy_helper
+
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"{path}: ONNX model not found")
+    try:
+        model = onnx.load(str(path))
+    except Exception as exc:  # onnx raises DecodeError and others for a damaged file
+        raise ModelError(f"{path}: not a readable ONNX file ({exc})") from None
+    props = {p.key: p.value for p in model.metadata_props}
+    try:
+        width = float(props["ddvo.width_multiplier"])
+        size = (int(props["ddvo.input_height"]), int(props["ddvo.input_width"]))
+        config = json.loads(props.get("ddvo.train_config", "{}"))
+    except (KeyError, ValueError) as exc:
+        raise ModelError(f"{path}: metadata lacks or garbles ddvo.width_multiplier / input size / train_config ({exc}); "
+                         "only files written by vo-export can be fine-tuned") from None
+    arrays = {init.name: numpy_helper.to_array(init) for init in model.graph.initializer}
+    # The exporter stores identical tensors once (e.g. the zero biases of an untrained network) and
+    # gives the other names as Identity nodes of the one it kept.
+    for node in model.graph.node:
+        if node.op_type == "Identity" and node.input and node.input[0] in arrays:
+            arrays.setdefault(node.output[0], arrays[node.input[0]])
+    state = {name[len(_ONNX_WEIGHT_PREFIX):]: torch.from_numpy(array.copy())
+             for name, array in arrays.items() if name.startswith(_ONNX_WEIGHT_PREFIX)}
+    net = DepthNet(width=width)
+    try:
+        net.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise ModelError(f"{path}: its weights do not fit DepthNet(width={width}) (not written by vo-export?): {first}") from None
+    net.eval()
+    x = np.random.default_rng(0).standard_normal((1, 3, *size), dtype=np.float32)
+    check = parity(make_session(path), net, x, "rebuilt from ONNX")
+    if not check.ok:
+        raise ModelError(f"{path}: the Depth-CNN rebuilt from its weights differs from the file: {check.describe()}")
+    return LoadedDepthNet(net=net, width=width, input_size=size, config=config,
+                          git_revision=props.get("ddvo.git_revision", "unknown"), step=int(props.get("ddvo.train_step", -1)))
 
 
 def contract_metadata(loaded: LoadedDepthNet) -> dict[str, str]:
@@ -239,31 +296,47 @@ def normalize_images(images: np.ndarray, props: dict[str, str]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ParityCheck:
-    """onnxruntime against torch on one input batch."""
+    """onnxruntime against torch on one input batch.
+
+    ``tolerance`` is :data:`PARITY_TOLERANCE`, or twice torch's own float32 rounding error on the
+    batch (``float32_error``: max |torch float32 - torch float64|) where that is larger: a trained
+    network can amplify rounding to more than 1e-4 on some inputs (the shipped model: 1.8e-3 on one
+    N(0, 1) image at 208x64, where onnxruntime was 7.6e-4 from float64), and the check must not fail
+    a correct export for that. A wrong graph or wrong weights differ by orders of magnitude more.
+    """
 
     name: str
     shape: tuple[int, int, int, int]
     max_abs_diff: float
+    float32_error: float = 0.0
+
+    @property
+    def tolerance(self) -> float:
+        return max(PARITY_TOLERANCE, 2.0 * self.float32_error)
 
     @property
     def ok(self) -> bool:
-        return self.max_abs_diff < PARITY_TOLERANCE
+        return self.max_abs_diff < self.tolerance
 
     def describe(self) -> str:
         b, c, h, w = self.shape
         verdict = "ok" if self.ok else "FAILED"
+        why = f", twice torch's float32 error {self.float32_error:.1e}" if self.tolerance > PARITY_TOLERANCE else ""
         return (f"{self.name:<24} batch {b} at {w}x{h}: max |onnxruntime - torch| = {self.max_abs_diff:.2e} "
-                f"(< {PARITY_TOLERANCE:.0e}) {verdict}")
+                f"(< {self.tolerance:.0e}{why}) {verdict}")
 
 
 def parity(session: ort.InferenceSession, net: nn.Module, x: np.ndarray, name: str) -> ParityCheck:
-    """Max abs difference of the ONNX output and ``net(x)[0]`` (finest scale) on ``x`` (B, 3, H, W)."""
+    """Max abs difference of the ONNX output and ``net(x)[0]`` (finest scale) on ``x`` (B, 3, H, W),
+    and torch's own float32 error on ``x`` (against a float64 copy of ``net``)."""
     (out,) = session.run([OUTPUT_NAME], {INPUT_NAME: x})
     with torch.inference_mode():
         ref = net(torch.from_numpy(x))[0].numpy()
+        ref64 = copy.deepcopy(net).double()(torch.from_numpy(x).double())[0].numpy()
     if out.shape != ref.shape:
         raise ModelError(f"{name}: ONNX output shape {out.shape} differs from torch's {ref.shape}")
-    return ParityCheck(name, tuple(x.shape), float(np.abs(out - ref).max()))  # type: ignore[arg-type]
+    return ParityCheck(name, tuple(x.shape), float(np.abs(out - ref).max()),  # type: ignore[arg-type]
+                       float(np.abs(ref.astype(np.float64) - ref64).max()))
 
 
 def second_size(input_size: tuple[int, int]) -> tuple[int, int]:

@@ -143,3 +143,53 @@ def test_augment_keys_in_the_training_config(tmp_path: Path) -> None:
         load_train_config(None, ["augment.hue=0.7"])
     with pytest.raises(ConfigError, match="unknown config key augment.gamma"):
         load_train_config(None, ["augment.gamma=0.1"])
+
+
+def _grey_colour_gap(net: torch.nn.Module, frames: list[np.ndarray]) -> float:
+    """Mean relative difference of the depths of colour frames and their grey conversions (as a grey
+    camera gives them to vo-run), each map divided by its mean first (the model's scale is relative)."""
+    from training.nets import normalize_input
+
+    gaps = []
+    for rgb in frames:
+        grey = to_rgb(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+        x = torch.from_numpy(np.stack([rgb, grey])).permute(0, 3, 1, 2).float() / 255.0
+        with torch.no_grad():
+            depth = 1.0 / net(normalize_input(x))[0][:, 0].double().numpy()
+        depth /= depth.mean(axis=(1, 2), keepdims=True)
+        gaps.append(float(np.mean(np.abs(depth[1] - depth[0]) / depth[0])))
+    return float(np.mean(gaps))
+
+
+@pytest.mark.slow
+def test_grey_and_colour_give_the_same_depth_after_training_with_grey_conversion(tmp_path: Path) -> None:
+    """Grey conversion in training, on a tiny clip: the shipped model (trained on colour only) gives
+    depths 21.7 % apart for a colour frame and its grey version (mean relative difference, each map
+    divided by its mean); 40 steps of fine-tuning on a 16-frame clip with grey conversion (probability
+    0.5) bring that to 9.2 %. The same 40 steps without it (augment.enabled=false, or grey applied to
+    the loss's frames instead of the networks' input) raise it to 29.1 %. Tolerance: 13 %."""
+    from export.onnx import load_depth_net, load_depth_net_from_onnx
+    from training.checkpoint import save_checkpoint
+    from training.trainer import train
+    from vo.depth import DEFAULT_MODEL_PATH
+
+    root = ensure_sequence(tmp_path / "synth", "50", frames=16, width=208, height=64, seed=50, progress=False)
+    seq = KittiOdometrySequence(root, "50", camera=2)
+    frames = [seq[i].image for i in range(len(seq))]
+    shipped = load_depth_net_from_onnx(DEFAULT_MODEL_PATH)
+    before = _grey_colour_gap(shipped.net, frames)
+    init = tmp_path / "init.pt"
+    save_checkpoint(init, {"depth_net": shipped.net.state_dict(), "pose_net": None, "width": shipped.width,
+                           "input_size": list(shipped.input_size), "config": {}, "git_revision": "test", "step": 0})
+    cfg = load_train_config(None, [
+        f"data.root={root}", "data.sequences=[50]", "data.synth_frames=16", "data.height=64", "data.width=208",
+        "data.cameras=[2]", "data.min_flow_px=0", f"model.init_checkpoint={init}", "model.width=0.25",
+        "model.pose=ddvo", "model.ddvo.levels=2", "optim.lr=1e-3", "schedule.batch_size=2", "schedule.steps=40",
+        "schedule.threads=2", "schedule.log_every=100", "augment.enabled=true", "augment.jitter_probability=0",
+        "augment.grey_probability=0.5",
+    ])
+    summary = train(cfg, tmp_path / "run", progress=False)
+    after = _grey_colour_gap(load_depth_net(summary.checkpoint).net, frames)
+    print(f"grey vs colour depth: {before:.3f} before, {after:.3f} after 40 steps with grey conversion")
+    assert before == pytest.approx(0.217, abs=0.01)
+    assert after < 0.13

@@ -1,4 +1,4 @@
-"""Console scripts of the training package: ``vo-train``, ``vo-prepare``, ``vo-eval-depth``.
+"""Console scripts of the training package: ``vo-train``, ``vo-prepare``, ``vo-eval-depth``, ``vo-adapt``.
 
 Each imports its command module lazily through ``vo.cli.entry_points._launch``, which turns the
 project's errors into one line and exit status 1.
@@ -29,3 +29,8 @@ def prepare(argv: list[str] | None = None) -> None:
 def eval_depth(argv: list[str] | None = None) -> None:
     """``vo-eval-depth``."""
     sys.exit(_launch("training.cli_eval_depth", argv))
+
+
+def adapt(argv: list[str] | None = None) -> None:
+    """``vo-adapt``."""
+    sys.exit(_launch("training.cli_adapt", argv))

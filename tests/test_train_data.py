@@ -225,7 +225,7 @@ def test_the_shared_raw_drive_is_read_with_its_intrinsics(shared_raw_clip: Clip,
     optimizer.step()
     assert torch.isfinite(out.total) and 0.05 < float(out.photometric.detach()) < 5.0
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in depth_net.parameters())
-    assert sum(float((p - b).abs().sum()) for p, b in zip(depth_net.parameters(), before, strict=True)) > 0
+    assert sum(float((p.detach() - b).abs().sum()) for p, b in zip(depth_net.parameters(), before, strict=True)) > 0
 
 
 def test_mixed_triplets_repeat_the_smaller_source(synth_root: Path, tmp_path: Path) -> None:

@@ -209,3 +209,21 @@ def test_vo_eval_depth_stereo_on_the_real_clip_reports_the_constant(tmp_path: Pa
     assert set(figures) == {"dense", "eigen"}
     assert figures["dense"] == pytest.approx((0.542, 0.561), abs=0.01)
     assert figures["eigen"] == pytest.approx((0.269, 0.439), abs=0.01)
+
+
+def test_vo_eval_depth_grey_input_on_the_lidar_frames(tmp_path: Path) -> None:
+    """``--grey`` feeds the colour KITTI object frames as a grey camera gives them: the shipped model
+    (trained on synthetic colour) scores 0.280 on grey against 0.376 on colour (constant 0.359)."""
+    from training.cli_eval_depth import main
+    from vo.depth import DEFAULT_MODEL_PATH
+
+    figures = {}
+    for grey in (False, True):
+        out = tmp_path / f"{grey}.json"
+        assert main(["--model", str(DEFAULT_MODEL_PATH), "--kitti-object", str(shared_path("kitti_object")),
+                     "--out", str(out), *(["--grey"] if grey else [])]) == 0
+        doc = json.loads(out.read_text())
+        assert doc["grey"] is grey
+        figures[grey] = (doc["mean"]["abs_rel"], doc["constant"]["abs_rel"])
+    assert figures[False] == pytest.approx((0.376, 0.359), abs=0.005)
+    assert figures[True] == pytest.approx((0.280, 0.359), abs=0.005)

@@ -46,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="a video file or a folder of images (sorted by name); or use --root and --seq")
     parser.add_argument("--calib", nargs="+", metavar="V",
                         help="intrinsics of the video at its native size: a file with one line 'fx fy cx cy' "
-                             "(as vo-run --calib) or the four numbers; default: calib.txt in the image folder")
+                             "(as vo-run --calib) or the four numbers; default: calib.txt in the image folder, "
+                             "or VIDEO.txt beside a video file")
     parser.add_argument("--root", type=Path, help="a KITTI odometry root (sequences/NN/), instead of a video")
     parser.add_argument("--seq", help="the KITTI sequence, e.g. 06 (intrinsics from its calib.txt)")
     parser.add_argument("--camera", type=int, choices=(0, 1, 2, 3), default=2,

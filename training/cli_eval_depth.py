@@ -54,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="eigen: Garg crop, 1e-3..80 m; dense: whole image, 1..80 m; make3d: central crop, "
                              "< 70 m (all median-scaled per image); auto (default): dense with --reference stereo, "
                              "else eigen")
+    parser.add_argument("--grey", action="store_true",
+                        help="convert every image to grey (three equal channels, as vo-run feeds a grey camera) "
+                             "before predicting: the colour model's figure on grey input")
     parser.add_argument("--device", default="cpu", help="torch device for checkpoints (cpu, cuda)")
     parser.add_argument("--out", type=Path, help="write the mean and per-image metrics as JSON")
     args = parser.parse_args(argv)
@@ -74,13 +77,23 @@ def main(argv: list[str] | None = None) -> int:
     if protocol == "auto":
         protocol = "dense" if args.odometry and args.reference == "stereo" else "eigen"
     predict = load_predictor(args.model, args.device)
+    if args.grey:
+        import cv2
+
+        from vo.data.images import to_rgb
+
+        colour_predict = predict
+
+        def predict(image):  # noqa: ANN001, ANN202
+            return colour_predict(to_rgb(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)))
     result = evaluate_with_baseline(tqdm(samples, desc="eval", unit="image"), predict, protocol=protocol)
     reference = f", {args.reference} reference depth" if args.odometry else ""
-    print(f"{protocol} protocol{reference}, {result.count} images, per-image median scaling "
+    grey = ", grey input" if args.grey else ""
+    print(f"{protocol} protocol{reference}{grey}, {result.count} images, per-image median scaling "
           "(constant: a constant depth on the same pixels):")
     print(result.format_table())
     if args.out:
-        doc = {"protocol": protocol, "model": str(args.model), "alignment": "per-image median scaling",
+        doc = {"protocol": protocol, "model": str(args.model), "alignment": "per-image median scaling", "grey": args.grey,
                **({"reference": args.reference, "sequence": args.seq, "every": args.every} if args.odometry else {}),
                "mean": result.mean.to_dict(), "constant": result.constant.to_dict(),
                "per_image": [None if p is None else p[0].to_dict() for p in result.per_image],

@@ -159,7 +159,10 @@ def load_train_config(path: str | os.PathLike | None = None, overrides: list[str
         with tempfile.TemporaryDirectory() as tmp:
             file = Path(tmp) / "config.yaml"
             file.write_text(yaml.safe_dump(base))
-            return load_config(TrainConfig, file, overrides)
+            try:
+                return load_config(TrainConfig, file, overrides)
+            except ConfigError as exc:  # the temporary file means nothing to the user
+                raise ConfigError(str(exc).removeprefix(f"{file}: ")) from None
     except (ValueError, TypeError) as exc:
         where = f"{path}: " if path else ""
         raise ConfigError(f"{where}{exc}") from None

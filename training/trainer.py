@@ -232,12 +232,18 @@ class RunLogger:
                 self.writer.add_scalar(f"train/{key}", value, int(values["step"]))
 
     def validation(self, step: int, values: dict[str, float]) -> None:
+        columns = sorted(values)
         new = not self.val_path.is_file()
+        if not new:
+            # a resumed run keeps the file's columns (an older run may have logged fewer metrics)
+            with open(self.val_path, newline="") as f:
+                header = next(csv.reader(f), None)
+            columns = header[1:] if header else columns
         with open(self.val_path, "a", newline="") as f:
             writer = csv.writer(f)
             if new:
-                writer.writerow(["step", *sorted(values)])
-            writer.writerow([step, *(f"{values[k]:.9g}" for k in sorted(values))])
+                writer.writerow(["step", *columns])
+            writer.writerow([step, *(f"{values.get(k, float('nan')):.9g}" for k in columns)])
         for key, value in values.items():
             self.writer.add_scalar(f"val/{key}", value, step)
 

@@ -162,12 +162,14 @@ def _grey_colour_gap(net: torch.nn.Module, frames: list[np.ndarray]) -> float:
 
 
 @pytest.mark.slow
-def test_grey_and_colour_give_the_same_depth_after_training_with_grey_conversion(tmp_path: Path) -> None:
+@pytest.mark.parametrize("grey", [True, False], ids=["grey-conversion", "without"])
+def test_grey_and_colour_give_the_same_depth_after_training_with_grey_conversion(tmp_path: Path, grey: bool) -> None:
     """Grey conversion in training, on a tiny clip: the shipped model (trained on colour only) gives
     depths 21.7 % apart for a colour frame and its grey version (mean relative difference, each map
     divided by its mean); 40 steps of fine-tuning on a 16-frame clip with grey conversion (probability
-    0.5) bring that to 9.2 %. The same 40 steps without it (augment.enabled=false, or grey applied to
-    the loss's frames instead of the networks' input) raise it to 29.1 %. Tolerance: 13 %."""
+    0.5) bring that to 9.2 %. The same 40 steps without it (what a wrong implementation, e.g. grey
+    applied to the loss's frames instead of the networks' input, amounts to) raise it to 29.1 %.
+    Tolerance: under 13 % with grey conversion."""
     from export.onnx import load_depth_net, load_depth_net_from_onnx
     from training.checkpoint import save_checkpoint
     from training.trainer import train
@@ -185,11 +187,15 @@ def test_grey_and_colour_give_the_same_depth_after_training_with_grey_conversion
         f"data.root={root}", "data.sequences=[50]", "data.synth_frames=16", "data.height=64", "data.width=208",
         "data.cameras=[2]", "data.min_flow_px=0", f"model.init_checkpoint={init}", "model.width=0.25",
         "model.pose=ddvo", "model.ddvo.levels=2", "optim.lr=1e-3", "schedule.batch_size=2", "schedule.steps=40",
-        "schedule.threads=2", "schedule.log_every=100", "augment.enabled=true", "augment.jitter_probability=0",
-        "augment.grey_probability=0.5",
+        "schedule.threads=2", "schedule.log_every=100", f"augment.enabled={str(grey).lower()}",
+        "augment.jitter_probability=0", "augment.grey_probability=0.5",
     ])
     summary = train(cfg, tmp_path / "run", progress=False)
     after = _grey_colour_gap(load_depth_net(summary.checkpoint).net, frames)
-    print(f"grey vs colour depth: {before:.3f} before, {after:.3f} after 40 steps with grey conversion")
+    print(f"grey vs colour depth: {before:.3f} before, {after:.3f} after 40 steps "
+          f"{'with' if grey else 'without'} grey conversion")
     assert before == pytest.approx(0.217, abs=0.01)
-    assert after < 0.13
+    if grey:
+        assert after < 0.13
+    else:
+        assert after > 0.2  # the tolerance is one a model trained without grey conversion fails

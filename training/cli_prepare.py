@@ -4,7 +4,9 @@
         data.eigen_test_split=../shared/data/splits/eigen_test_files.txt [--cache DIR]
 
 Resumable: clips already prepared with the same settings are skipped. ``vo-train`` calls the
-same preparation, so running this first is optional (useful on a machine without GPUs).
+same preparation, so running this first is optional (useful on a machine without GPUs). A config
+with a ``mix`` section prepares the mixed-in source too, into its own cache (``--cache`` is for
+``data``'s).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 def main(argv: list[str] | None = None) -> int:
     from training.config import load_train_config
     from training.data import TripletDataset
-    from training.data.build import check_data_config, prepare_from_config
+    from training.data.build import check_data_config, mix_data_config, prepare_from_config
 
     parser = argparse.ArgumentParser(prog="vo-prepare", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -29,7 +31,10 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_train_config(args.config, args.overrides)
     data = cfg.data if args.cache is None else dataclasses.replace(cfg.data, cache_dir=str(args.cache))
     check_data_config(data, config=str(args.config), command="vo-prepare")
-    cache = prepare_from_config(data, progress=not args.no_progress)
-    dataset = TripletDataset(cache)
-    print(f"{cache}: {len(dataset.clips)} clips, {len(dataset)} triplets of {dataset.size_hw[1]}x{dataset.size_hw[0]}")
+    mixed = mix_data_config(cfg.data, cfg.mix)
+    for part in (data, mixed) if mixed is not None else (data,):
+        cache = prepare_from_config(part, progress=not args.no_progress)
+        dataset = TripletDataset(cache)
+        print(f"{cache}: {len(dataset.clips)} clips, {len(dataset)} triplets of "
+              f"{dataset.size_hw[1]}x{dataset.size_hw[0]} ({'mix' if part is mixed else 'data'}: {part.source})")
     return 0

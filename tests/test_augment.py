@@ -91,7 +91,8 @@ class _Forward(PoseStrategy):
         super().__init__(None)
         self.net_images: list[torch.Tensor | None] = []
 
-    def forward(self, images, K, inv_depth_ref, net_images=None):  # noqa: ANN001, ANN201
+    def forward(self, images: torch.Tensor, K: torch.Tensor, inv_depth_ref: torch.Tensor,
+                net_images: torch.Tensor | None = None) -> torch.Tensor:
         self.net_images.append(net_images)
         T = torch.eye(4).repeat(images.shape[0], 2, 1, 1)
         T[:, 0, 2, 3], T[:, 1, 2, 3] = 0.5, -0.5

@@ -32,7 +32,7 @@ import shutil
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -47,6 +47,10 @@ from vo.data.images import to_rgb
 from vo.errors import ConfigError, DataError, ModelError
 from vo.geometry import resize_intrinsics
 from vo.trajectory_io import atomic_write_text
+
+if TYPE_CHECKING:
+    from export.onnx import LoadedDepthNet
+    from training.batch import TripletBatch
 
 log = logging.getLogger(__name__)
 
@@ -113,11 +117,8 @@ def _file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def starting_weights(path: Path):
-    """The Depth-CNN to fine-tune: from an ONNX file of ``vo-export`` or a ``vo-train`` checkpoint.
-
-    Returns an :class:`export.onnx.LoadedDepthNet`.
-    """
+def starting_weights(path: Path) -> LoadedDepthNet:
+    """The Depth-CNN to fine-tune: from an ONNX file of ``vo-export`` or a ``vo-train`` checkpoint."""
     from export.onnx import load_depth_net, load_depth_net_from_onnx
 
     if path.suffix.lower() == ".onnx":
@@ -201,7 +202,7 @@ def read_frames(request: AdaptRequest, reader: Any, size: tuple[int, int]) -> tu
     return frames, K
 
 
-def adapt_config(request: AdaptRequest, loaded, size_hw: tuple[int, int], work: Path) -> TrainConfig:
+def adapt_config(request: AdaptRequest, loaded: LoadedDepthNet, size_hw: tuple[int, int], work: Path) -> TrainConfig:
     """The training config of the adaptation: the model's own loss settings, DDVO poses, the work folder's
     prepared frames, then the request's ``key=value`` overrides."""
     stored = loaded.config if isinstance(loaded.config, dict) else {}
@@ -253,7 +254,7 @@ class _Subset:
     def __len__(self) -> int:
         return len(self.indices)
 
-    def batch(self, indices: Sequence[int], flips: Sequence[bool]):
+    def batch(self, indices: Sequence[int], flips: Sequence[bool]) -> TripletBatch:
         return self.dataset.batch([self.indices[i] for i in indices], flips)
 
 

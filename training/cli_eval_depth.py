@@ -79,12 +79,13 @@ def main(argv: list[str] | None = None) -> int:
     predict = load_predictor(args.model, args.device)
     if args.grey:
         import cv2
+        import numpy as np
 
         from vo.data.images import to_rgb
 
         colour_predict = predict
 
-        def predict(image):  # noqa: ANN001, ANN202
+        def predict(image: np.ndarray) -> np.ndarray:
             return colour_predict(to_rgb(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)))
     result = evaluate_with_baseline(tqdm(samples, desc="eval", unit="image"), predict, protocol=protocol)
     reference = f", {args.reference} reference depth" if args.odometry else ""

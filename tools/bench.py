@@ -1156,7 +1156,17 @@ def main(argv: list[str] | None = None) -> int:
     page_path = args.out
     json_path = args.json or page_path.with_suffix(".json")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    logging.getLogger("vo").setLevel(logging.ERROR)  # e.g. the real clip's missing times.txt, once per run
+    vo_logger = logging.getLogger("vo")
+    vo_level = vo_logger.level
+    vo_logger.setLevel(logging.ERROR)  # e.g. the real clip's missing times.txt, once per run
+    try:
+        return _run(args, preset, settings, page_path, json_path)
+    finally:  # main() also runs inside other programs (the tests): leave their logging as it was
+        vo_logger.setLevel(vo_level)
+
+
+def _run(args: argparse.Namespace, preset: str, settings: Settings, page_path: Path, json_path: Path) -> int:
+    """The benchmark itself (see :func:`main`)."""
     meter = LoadMeter()
     doc = _read_doc(json_path)
     if doc is not None and doc.get("settings", {}).get("name") != preset:

@@ -65,6 +65,15 @@ def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+def _adapt(args: list[str]) -> tuple[int, str]:
+    """Run ``vo-adapt`` in its own process: exit status and what it printed. Trained in the test
+    process, a later test's scipy cKDTree segfaulted (test_synth, in the whole suite only)."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-m", "training.cli_adapt", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=600)
+    return proc.returncode, proc.stdout + proc.stderr
+
+
 def _args(frames: Path, calib: list[str], model: Path, out: Path, *extra: str) -> list[str]:
     return [str(frames), "--calib", *calib, "--model", str(model), "--out", str(out), "--batch-size", "2",
             "--checkpoint-every", "2", "--lr", "1e-3", "--threads", "1", "--no-progress", *extra]
@@ -100,10 +109,10 @@ def test_only_depth_nets_written_by_vo_export_can_be_adapted(tmp_path: Path) -> 
 
 
 def test_adapting_lowers_the_loss_and_writes_a_checked_model(tmp_path: Path, frames: Path, calib: list[str],
-                                                            tiny_model: Path, capsys: pytest.CaptureFixture[str]) -> None:
+                                                            tiny_model: Path) -> None:
     out = tmp_path / "adapted.onnx"
-    assert main(_args(frames, calib, tiny_model, out, "--steps", "8")) == 0
-    printed = capsys.readouterr().out
+    status, printed = _adapt(_args(frames, calib, tiny_model, out, "--steps", "8"))
+    assert status == 0, printed
     assert "trained to step 8 of 8" in printed and "real images" in printed
     state = json.loads((tmp_path / "adapted.adapt" / "adapt.json").read_text())
     after = state["invocations"][-1]["loss_after"]
@@ -140,15 +149,18 @@ def test_a_killed_adaptation_resumes_where_its_checkpoint_is(tmp_path: Path, fra
     killed_at = saved[-1]
     assert not out.exists()  # killed before the export
     target = killed_at + 4
-    assert main(_args(frames, calib, tiny_model, out, "--steps", str(target))) == 0
+    status, printed = _adapt(_args(frames, calib, tiny_model, out, "--steps", str(target)))
+    assert status == 0, printed
     state = json.loads((work / "adapt.json").read_text())
     assert [(i["start_step"], i["end_step"]) for i in state["invocations"]] == [(killed_at, target)]
     with open(work / "run" / "train_log.csv", newline="") as f:
         steps = [int(row["step"]) for row in csv.DictReader(f)]
     assert steps == list(range(1, target + 1))  # one run's log: rows the kill left after the checkpoint dropped
     # a time limit stops after the step that crosses it; the same command then goes on
-    assert main(_args(frames, calib, tiny_model, out, "--steps", str(target + 6), "--minutes", "1e-6")) == 0
-    assert main(_args(frames, calib, tiny_model, out, "--steps", str(target + 6))) == 0
+    status, printed = _adapt(_args(frames, calib, tiny_model, out, "--steps", str(target + 6), "--minutes", "1e-6"))
+    assert status == 0, printed
+    status, printed = _adapt(_args(frames, calib, tiny_model, out, "--steps", str(target + 6)))
+    assert status == 0, printed
     state = json.loads((work / "adapt.json").read_text())
     assert [(i["start_step"], i["end_step"], i["time_limited"]) for i in state["invocations"][1:]] == [
         (target, target + 1, True), (target + 1, target + 6, False)]

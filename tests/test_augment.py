@@ -3,6 +3,9 @@ the original frames, seeded draws, the config keys."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -10,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import REPO
 from training.augment import (
     AugmentConfig,
     TripletAugmentation,
@@ -173,7 +177,6 @@ def test_grey_and_colour_give_the_same_depth_after_training_with_grey_conversion
     Tolerance: under 13 % with grey conversion."""
     from export.onnx import load_depth_net, load_depth_net_from_onnx
     from training.checkpoint import save_checkpoint
-    from training.trainer import train
     from vo.depth import DEFAULT_MODEL_PATH
 
     root = ensure_sequence(tmp_path / "synth", "50", frames=16, width=208, height=64, seed=50, progress=False)
@@ -184,15 +187,23 @@ def test_grey_and_colour_give_the_same_depth_after_training_with_grey_conversion
     init = tmp_path / "init.pt"
     save_checkpoint(init, {"depth_net": shipped.net.state_dict(), "pose_net": None, "width": shipped.width,
                            "input_size": list(shipped.input_size), "config": {}, "git_revision": "test", "step": 0})
-    cfg = load_train_config(None, [
+    overrides = [
         f"data.root={root}", "data.sequences=[50]", "data.synth_frames=16", "data.height=64", "data.width=208",
         "data.cameras=[2]", "data.min_flow_px=0", f"model.init_checkpoint={init}", "model.width=0.25",
         "model.pose=ddvo", "model.ddvo.levels=2", "optim.lr=1e-3", "schedule.batch_size=2", "schedule.steps=40",
         "schedule.threads=2", "schedule.log_every=100", f"augment.enabled={str(grey).lower()}",
         "augment.jitter_probability=0", "augment.grey_probability=0.5",
-    ])
-    summary = train(cfg, tmp_path / "run", progress=False)
-    after = _grey_colour_gap(load_depth_net(summary.checkpoint).net, frames)
+    ]
+    load_train_config(None, overrides)  # a wrong key fails here, with its name
+    # Training runs in its own process: trained in-process after open3d rendered the clip, a later
+    # test's scipy cKDTree segfaulted (test_synth, in the whole suite only).
+    run = tmp_path / "run"
+    script = ("import sys; from pathlib import Path; from training.config import load_train_config; "
+              "from training.trainer import train; train(load_train_config(None, sys.argv[2:]), Path(sys.argv[1]), "
+              "progress=False)")
+    subprocess.run([sys.executable, "-c", script, str(run), *overrides], check=True, cwd=REPO, timeout=900)
+    checkpoint = json.loads((run / "summary.json").read_text())["checkpoint"]
+    after = _grey_colour_gap(load_depth_net(checkpoint).net, frames)
     print(f"grey vs colour depth: {before:.3f} before, {after:.3f} after 40 steps "
           f"{'with' if grey else 'without'} grey conversion")
     assert before == pytest.approx(0.217, abs=0.01)

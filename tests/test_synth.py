@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -10,7 +12,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from tests.conftest import shared_path
+from tests.conftest import REPO, shared_path
 from vo.cli import synth as synth_cli
 from vo.data.images import to_gray
 from vo.data.kitti import KittiOdometrySequence, KittiRawDrive
@@ -358,7 +360,18 @@ def test_ground_follows_each_pass_where_the_path_comes_back() -> None:
     Real trajectories come back to a street at another height (KITTI 09 closes its loop 3.2 m off,
     08 crosses itself up to 6.5 m off); one static ground cannot follow both passes, so frames of
     each pass see a view whose ground follows that pass.
+
+    Checked in a child process: in the whole suite (never alone, nor after any subset of the
+    earlier test files tried) building this world segfaulted in scipy's cKDTree construction,
+    after the tests that train torch networks in the test process had run; cause not found.
     """
+    proc = subprocess.run([sys.executable, "-c", "from tests.test_synth import check_lap_world; check_lap_world()"],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def check_lap_world() -> None:
+    """The body of :func:`test_ground_follows_each_pass_where_the_path_comes_back`."""
     n, radius = 480, 400.0 / (2 * np.pi)  # 1 m a frame round a 400 m circle, then 80 m of it again
     angle = np.arange(n) / radius
     T = np.tile(np.eye(4), (n, 1, 1))

@@ -748,11 +748,16 @@ def _section_figures(doc: dict, name: str) -> dict | None:
     return sec["figures"] if sec and sec.get("status") == "ok" else None
 
 
+def _target(doc: dict, section: str, text: str) -> tuple[dict, dict | None]:
+    """A target's record, not measured until its check says otherwise, and its section's figures
+    (None when the section did not run or failed)."""
+    return {"target": text, "status": "not measured"}, _section_figures(doc, section)
+
+
 def target_fps(doc: dict) -> dict:
     """End to end with learned depth at least 20 frames/s at 416x128 (section 4, every length)."""
-    t = {"target": f"vo-run end to end with the shipped model at least {TARGET_FPS:g} frames/s at 416x128 "
-                   f"on {os.cpu_count()} cores", "status": "not measured"}
-    fig = _section_figures(doc, "run")
+    t, fig = _target(doc, "run", f"vo-run end to end with the shipped model at least {TARGET_FPS:g} frames/s at 416x128 "
+                   f"on {os.cpu_count()} cores")
     if not fig:
         return t
     runs = fig["runs"]
@@ -788,9 +793,8 @@ def _shared_note(doc: dict, section: str) -> str:
 
 def target_colmap(doc: dict) -> dict:
     """On the real clip, vo-run's ATE within 2x of COLMAP's at 50x its speed or more (any variant)."""
-    t = {"target": f"real clip {REAL_SEQ}: vo-run's ATE after Sim(3) within {TARGET_ATE_FACTOR:g}x of COLMAP's, "
-                   f"at {TARGET_SPEED_FACTOR:g}x COLMAP's frames/s or more", "status": "not measured"}
-    fig = _section_figures(doc, "colmap")
+    t, fig = _target(doc, "colmap", f"real clip {REAL_SEQ}: vo-run's ATE after Sim(3) within {TARGET_ATE_FACTOR:g}x of COLMAP's, "
+                   f"at {TARGET_SPEED_FACTOR:g}x COLMAP's frames/s or more")
     if not fig:
         return t
     real = next((d for d in fig["datasets"] if d["kind"] == "real"), None)
@@ -838,9 +842,8 @@ def target_colmap(doc: dict) -> dict:
 
 def target_dvo(doc: dict) -> dict:
     """DVO at least 4x faster than Open3D (default setting) at equal or better accuracy, on every pair set."""
-    t = {"target": f"DVO at least {TARGET_DVO_SPEEDUP:g}x faster than Open3D ({O3D_DEFAULT}) at equal or better "
-                   "translation accuracy, on the same pairs", "status": "not measured"}
-    fig = _section_figures(doc, "dvo")
+    t, fig = _target(doc, "dvo", f"DVO at least {TARGET_DVO_SPEEDUP:g}x faster than Open3D ({O3D_DEFAULT}) at equal or better "
+                   "translation accuracy, on the same pairs")
     if not fig:
         return t
     lines, misses = [], []
@@ -876,9 +879,8 @@ def target_dvo(doc: dict) -> dict:
 
 def target_memory(doc: dict) -> dict:
     """Peak RSS within 100 MB from the shortest to the longest run of section 4."""
-    t = {"target": f"memory flat in sequence length: peak RSS within {TARGET_RSS_FLAT_MB:g} MB from the shortest "
-                   "to the longest run", "status": "not measured"}
-    fig = _section_figures(doc, "run")
+    t, fig = _target(doc, "run", f"memory flat in sequence length: peak RSS within {TARGET_RSS_FLAT_MB:g} MB from the shortest "
+                   "to the longest run")
     if not fig or len(fig["runs"]) < 2 or any(r["peak_rss_mb"] is None for r in fig["runs"]):
         return t
     short, long_ = fig["runs"][0], fig["runs"][-1]

@@ -215,3 +215,26 @@ def test_ddvo_strategy_batched_losses_finite(triplet):
     t = out.T_src_ref[..., :3, 3]
     assert float(t[0, 0, 2]) > 0 and float(t[0, 1, 2]) < 0
     assert torch.allclose(t[1, 0], t[0, 1], atol=0.05) and torch.allclose(t[1, 1], t[0, 0], atol=0.05)
+
+
+def test_non_differentiable_ddvo_same_pose_and_loss_but_no_gradient_through_the_pose(triplet):
+    """The supplement's "DVO": the same poses and loss value, but the depth's gradient lacks the part
+    that flows through DDVO's pseudo-inverse (so it differs from DDVO's)."""
+    images, depths, _, K = triplet
+    batch = TripletBatch(images, K)
+    grads, outs = [], []
+    for differentiable in (True, False):
+        net = _FixedDepth(1.0 / depths[0])
+        config = DdvoTorchConfig(levels=3, iterations=5, differentiable=differentiable)
+        inv_depth_ref = (1.0 / depths[0][1:2]).requires_grad_()
+        poses = DdvoStrategy(config)(images, K, inv_depth_ref)
+        assert poses.requires_grad is differentiable
+        out = compute_losses(batch, net, DdvoStrategy(config), LossConfig())
+        out.total.backward()
+        outs.append(out)
+        grads.append(net.inv_depth.grad.clone())
+    assert torch.allclose(outs[0].T_src_ref, outs[1].T_src_ref, atol=1e-6)
+    assert outs[0].total.item() == pytest.approx(outs[1].total.item(), rel=1e-6)
+    assert torch.isfinite(grads[1]).all() and grads[1].abs().sum() > 0
+    difference = float((grads[0] - grads[1]).abs().sum() / grads[0].abs().sum())
+    assert difference > 1e-3, "the differentiable DVO's gradient should include the path through the pose"

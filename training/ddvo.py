@@ -57,6 +57,7 @@ class DdvoTorchConfig:
     damping: float = 1e-6  # Tikhonov term on J^T M J relative to its mean diagonal (keeps textureless images solvable)
     min_level_size: int = 8  # coarser levels whose smaller side would fall below this are not used (as vo/dvo.py)
     min_in_view: float = 0.5  # a step that leaves fewer pixels in view is rejected (the official code stops below 0.5)
+    differentiable: bool = True  # False: the same DVO, its pose detached before the loss (the supplement's non-differentiable "DVO", EM-style: no gradient reaches the depth through the pose)
 
 
 def usable_levels(height: int, width: int, config: DdvoTorchConfig) -> int:

@@ -113,13 +113,18 @@ class PoseCnnStrategy(PoseStrategy):
 
 def _ddvo_pairs(images: Tensor, K: Tensor, inv_depth_ref: Tensor, config: DdvoTorchConfig,
                 T_init: Tensor | None) -> Tensor:
-    """DDVO of both sources against I2 in one batched call of size 2B; returns (B, 2, 4, 4)."""
+    """DDVO of both sources against I2 in one batched call of size 2B; returns (B, 2, 4, 4).
+
+    With ``config.differentiable`` off it runs without autograd, so the pose is a constant of the
+    loss (the supplement's non-differentiable "DVO").
+    """
     B = images.shape[0]
     ref = images[:, REFERENCE]
     src = torch.cat([images[:, s] for s in SOURCES], dim=0)
     init = None if T_init is None else T_init.transpose(0, 1).reshape(2 * B, 4, 4)
-    out = ddvo_track(torch.cat([ref, ref]), torch.cat([inv_depth_ref, inv_depth_ref]), src,
-                     torch.cat([K, K]), config, init)
+    with torch.set_grad_enabled(torch.is_grad_enabled() and config.differentiable):
+        out = ddvo_track(torch.cat([ref, ref]), torch.cat([inv_depth_ref, inv_depth_ref]), src,
+                         torch.cat([K, K]), config, init)
     return out.T_src_ref.reshape(2, B, 4, 4).transpose(0, 1)
 
 

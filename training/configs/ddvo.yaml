@@ -15,6 +15,7 @@ model:
   ddvo:
     levels: 5                     # coarse to fine over 5 scales, to handle large motion from the identity
     iterations: 10                # Gauss-Newton iterations per level (the official code: at most 10)
+    differentiable: true          # false: the pose is detached before the loss (the supplement's non-differentiable "DVO")
 loss:
   normalize: true                 # inverse-depth normalisation (eq. 7)
   smoothness_weight: 0.01         # lambda (paper section 5)

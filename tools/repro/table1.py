@@ -1,0 +1,77 @@
+"""Experiment 3 (paper Table 1, small): baseline, posecnn, ddvo and hybrid at one budget.
+
+Each configuration trains from scratch for the budget's steps, except the hybrid, which starts
+from the posecnn run and fine-tunes for ``budget.hybrid_steps`` (the paper's 10 + 2 epochs, in
+the same ratio). ``posecnn+`` continues the posecnn run for the same extra steps with its own
+Pose-CNN: the control that says whether the hybrid's gain is DDVO's or just more steps. Every
+model is measured on the held-out vo-synth worlds and the real clip 06 (depth against rendered
+depth and SGBM stereo, each beside a constant depth), with the supplement's 5-frame snippet
+protocol, and with whole ``vo-run`` trajectories (ATE after Sim(3)).
+"""
+
+from __future__ import annotations
+
+from repro.evaluate import (
+    depth_metrics,
+    evaluation_sequences,
+    export_model,
+    snippet_protocol,
+    vo_run,
+    write_json,
+)
+from repro.recipe import Context, RunSpec, RunState, cached
+
+#: Paper Table 1 (KITTI Eigen split, trained on KITTI raw "K (M)", 416x128, full-width networks).
+PAPER = {
+    "baseline": {"abs_rel": 0.213, "sq_rel": 3.770, "rmse": 6.925, "rmse_log": 0.294, "a1": 0.758, "a2": 0.909, "a3": 0.958},
+    "posecnn": {"abs_rel": 0.155, "sq_rel": 1.193, "rmse": 5.613, "rmse_log": 0.229, "a1": 0.797, "a2": 0.935, "a3": 0.975},
+    "ddvo": {"abs_rel": 0.159, "sq_rel": 1.347, "rmse": 5.789, "rmse_log": 0.234, "a1": 0.796, "a2": 0.933, "a3": 0.973},
+    "hybrid": {"abs_rel": 0.151, "sq_rel": 1.257, "rmse": 5.583, "rmse_log": 0.228, "a1": 0.810, "a2": 0.936, "a3": 0.974},
+}
+CONFIGS = ("baseline", "posecnn", "ddvo", "hybrid", "posecnn+")
+
+
+def specs(ctx: Context) -> dict[str, RunSpec]:
+    """The runs of the table (the scale-collapse experiment shares ``baseline`` and ``posecnn``)."""
+    extra = ctx.budget.hybrid_steps
+    return {
+        "baseline": RunSpec("baseline", "baseline.yaml"),
+        "posecnn": RunSpec("posecnn", "posecnn.yaml"),
+        "ddvo": RunSpec("ddvo", "ddvo.yaml"),
+        "hybrid": RunSpec("hybrid", "hybrid.yaml", steps=extra, init_from="posecnn"),
+        "posecnn+": RunSpec("posecnn_plus", "posecnn.yaml", steps=extra, init_from="posecnn"),
+    }
+
+
+def measure(ctx: Context, state: RunState, *, trajectories: bool = True) -> dict:
+    """Depth on every evaluation sequence; with ``trajectories`` also the snippet protocol and vo-run."""
+    seqs = evaluation_sequences(ctx.cache, ctx.kitti_root, **_eval_sizes(ctx))
+    ckpt = state.last_checkpoint
+    out = {"depth": [cached(state, f"depth_{s.seq}", lambda s=s: depth_metrics(ckpt, s)) for s in seqs]}
+    if trajectories:
+        onnx = export_model(ckpt, state.out / "model.onnx")
+        track = [s for s in seqs if s.seq in ("01", "02", "06")]
+        out["snippets"] = [cached(state, f"snippets_{s.seq}", lambda s=s: snippet_protocol(str(onnx), s))
+                           for s in track]
+        out["vo_run"] = [cached(state, f"vo_run_{s.seq}", lambda s=s: vo_run(str(onnx), s, state.out / f"vo_run_{s.seq}"))
+                         for s in track]
+    return out
+
+
+def _eval_sizes(ctx: Context) -> dict:
+    return {"worlds": ("01",), "frames": 12} if ctx.quick else {}
+
+
+def run(ctx: Context) -> dict:
+    """Train what is missing, measure every configuration, write ``table1.json``."""
+    rows = {}
+    for name, spec in specs(ctx).items():
+        state = ctx.trainer.ensure(spec)
+        rows[name] = {"run": state.to_dict(), **measure(ctx, state)}
+    doc = {"experiment": "table1", "budget": ctx.budget.describe(), "quick": ctx.quick,
+           "hybrid_split": f"posecnn {ctx.budget.steps} steps, then {ctx.budget.hybrid_steps} hybrid steps "
+                           f"(posecnn+: the same {ctx.budget.hybrid_steps} steps with the Pose-CNN)",
+           "paper": PAPER, "rows": rows}
+    write_json(ctx.results / "table1.json", doc)
+    return doc
+

@@ -29,6 +29,15 @@ WORLD = "05"
 MAX_ABS_REL = 0.2
 
 
+def _drop_keys_added_later(expected: dict, stored: dict, defaults: dict, prefix: str = "") -> None:
+    """Remove from ``expected`` every key the stored config lacks, checking it is at its default."""
+    for key in sorted(set(expected) - set(stored)):
+        assert expected.pop(key) == defaults[key], f"{prefix}{key} is not at its default"
+    for key, value in expected.items():
+        if isinstance(value, dict) and isinstance(stored.get(key), dict):
+            _drop_keys_added_later(value, stored[key], defaults[key], f"{prefix}{key}.")
+
+
 def test_the_model_is_shipped_small_and_documented() -> None:
     assert DEFAULT_MODEL_PATH.is_file(), f"{DEFAULT_MODEL_PATH} missing"
     assert DEFAULT_MODEL_PATH.stat().st_size < 25 * 2**20
@@ -48,11 +57,10 @@ def test_the_model_is_shipped_small_and_documented() -> None:
     stage1 = load_train_config(configs / "default_model.yaml", [])
     stage2 = load_train_config(configs / "default_model_finetune.yaml", [])
     expected = json.loads(json.dumps(config_to_dict(stage2)))
-    # Sections added to the training config after the model was trained (photometric augmentation,
-    # the data mix) must be at their defaults in the recipe, and those defaults change nothing.
-    defaults = json.loads(json.dumps(config_to_dict(TrainConfig())))
-    for section in sorted(set(expected) - set(config)):
-        assert expected.pop(section) == defaults[section], section
+    # Sections and keys added to the training config after the model was trained (photometric
+    # augmentation, the data mix, model.ddvo.differentiable) must be at their defaults in the
+    # recipe, and those defaults change nothing.
+    _drop_keys_added_later(expected, config, json.loads(json.dumps(config_to_dict(TrainConfig()))))
     assert not stage2.augment.enabled and not stage2.mix.source
     init = Path(config["model"].pop("init_checkpoint"))
     assert init.name == Path(expected["model"].pop("init_checkpoint")).name == f"step_{stage1.schedule.steps:08d}.pt"

@@ -89,35 +89,54 @@ def test_a_second_invocation_resumes_instead_of_retraining(quick_run: Path) -> N
     assert before == after
 
 
-def test_a_time_limit_stops_with_a_checkpoint_and_the_next_call_finishes(tmp_path: Path) -> None:
-    proc = _reproduce(tmp_path, "scale_collapse", "--time-limit", "0.01")
+def test_a_time_limit_stops_the_command_with_exit_3_and_says_how_to_go_on(tmp_path: Path) -> None:
+    proc = _reproduce(tmp_path, "scale_collapse", "--time-limit", "0.0001")
     assert proc.returncode == 3, proc.stdout[-1000:] + proc.stderr[-2000:]
     assert "run the same command again" in proc.stdout
-    ckpts = list((tmp_path / "runs").glob("*/checkpoints/*.pt"))
-    assert ckpts, "the time-limited run left no checkpoint"
-    proc = _reproduce(tmp_path, "scale_collapse")
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    doc = json.loads((tmp_path / "docs" / "reproduction" / "scale_collapse.json").read_text())
-    assert all(row["run"]["finished"] for row in doc["rows"].values())
+    assert (tmp_path / "docs" / "REPRODUCTION.md").is_file()  # the page is written with what there is
 
 
-def test_a_run_stopped_by_the_collapse_guard_is_kept_as_a_result(tmp_path: Path) -> None:
+def _in_child(tmp_path: Path, body: str) -> list[str]:
+    """Run ``body`` with a quick budget's ``Trainer`` factory in a child process; its printed words."""
     script = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(REPO / 'tools')!r})
         from pathlib import Path
-        from repro.recipe import Budget, RunSpec, Trainer, quick_budget
+        import training.trainer  # imported before any deadline starts
+        from repro.recipe import Budget, RunSpec, TimeUp, Trainer, quick_budget
         budget = quick_budget(Budget(real_share=0.0), Path({str(tmp_path / 'synth')!r}))
-        trainer = Trainer(budget, real_root=None, time_limit_s=None, runs=Path({str(tmp_path / 'runs')!r}),
-                          progress=False)
-        spec = RunSpec("collapse", "baseline.yaml", ("guards.collapse_inv_depth=100", "guards.collapse_patience=2"))
-        first = trainer.ensure(spec)
-        second = trainer.ensure(spec)
-        print(first.stopped["error"], first.stopped["step"], second.done_steps == first.done_steps)
-    """)
+        def trainer(limit):
+            return Trainer(budget, real_root=None, time_limit_s=limit, runs=Path({str(tmp_path / 'runs')!r}),
+                           progress=False)
+    """) + textwrap.dedent(body)
     env = {**os.environ, "PYTHONPATH": str(REPO), "VO_CACHE_DIR": str(tmp_path / "vo_cache")}
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, env=env, capture_output=True, text=True,
                           timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    error, step, same = proc.stdout.split()[-3:]
-    assert error == "DepthCollapseError" and int(step) == 2 and same == "True"
+    return proc.stdout.split()
+
+
+def test_a_time_limited_run_keeps_a_checkpoint_and_resumes_to_the_end(tmp_path: Path) -> None:
+    words = _in_child(tmp_path, """
+        spec = RunSpec("limited", "posecnn.yaml", ("schedule.checkpoint_every=100",), steps=40)
+        try:
+            trainer(1.0).ensure(spec)
+            print("not-stopped")
+        except TimeUp:
+            from repro.recipe import run_state
+            print("stopped", run_state(spec, budget, trainer(None).runs).done_steps)
+        final = trainer(None).ensure(spec)
+        print(final.done_steps, final.finished)
+    """)
+    assert words[0] == "stopped" and 0 < int(words[1]) < 40, words
+    assert words[2:] == ["40", "True"]
+
+
+def test_a_run_stopped_by_the_collapse_guard_is_kept_as_a_result(tmp_path: Path) -> None:
+    words = _in_child(tmp_path, """
+        spec = RunSpec("collapse", "baseline.yaml", ("guards.collapse_inv_depth=100", "guards.collapse_patience=2"))
+        first = trainer(None).ensure(spec)
+        second = trainer(None).ensure(spec)
+        print(first.stopped["error"], first.stopped["step"], second.done_steps == first.done_steps)
+    """)
+    assert words[-3:] == ["DepthCollapseError", "2", "True"], words

@@ -84,20 +84,25 @@ def _section_scale(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]:
     rows = doc["rows"]
     for anchor in ("anchor off", "anchor 0.01"):
         base, pose = rows.get(f"baseline, {anchor}"), rows.get(f"posecnn, {anchor}")
-        if not base or not pose or not base["scale_first"] or not pose["scale_first"]:
+        if not base or not pose or not base.get("scale_windows") or not pose.get("scale_windows"):
             continue
-        b_drop = base["scale_last"][0] / base["scale_first"][0]
-        p_drop = pose["scale_last"][0] / pose["scale_first"][0]
+        bw, pw = base["scale_windows"], pose["scale_windows"]
+        b_drop, p_drop = bw[-1] / bw[0], pw[-1] / pw[0]
+        falling = all(b < a for a, b in zip(bw[:-1], bw[1:], strict=True))
+        pose_falling = all(b < a for a, b in zip(pw[:-1], pw[1:], strict=True))
         broke = base["run"].get("stopped")
-        holds = broke is not None or b_drop < 0.5 * p_drop
-        text = (f"{anchor}: the baseline's mean raw inverse depth went from {base['scale_first'][0]:.3f} to "
-                f"{base['scale_last'][0]:.3f} (x{b_drop:.2f}), posecnn's from {pose['scale_first'][0]:.3f} to "
-                f"{pose['scale_last'][0]:.3f} (x{p_drop:.2f})"
+        holds = broke is not None or (falling and not pose_falling and b_drop < p_drop)
+        text = (f"mean over each {base['window_steps']}-step window, baseline "
+                + " -> ".join(f"{v:.2f}" for v in bw) + f" (x{b_drop:.2f}); posecnn "
+                + " -> ".join(f"{v:.2f}" for v in pw) + f" (x{p_drop:.2f})"
                 + (f"; the baseline was stopped by the guard at step {broke['step']} ({broke['error']})" if broke else ""))
-        verdicts.append((f"Fig. 3, {anchor}: without eq. 7 the scale shrinks during training and with it it stays",
-                         ("holds" if holds else "not seen at this budget") + f": {text}"))
-    lines += ["Rule: the claim holds where the baseline's scale ends below half of its start relative to posecnn's "
-              "(its last/first ratio under half of posecnn's) or its run is stopped by the collapse guard.", ""]
+        verdicts.append((f"Fig. 3, {anchor}: without eq. 7 the scale decreases throughout training, with it it "
+                         "stabilises", ("holds" if holds else "not seen at this budget") + f": {text}"))
+    lines += ["Rule: the claim holds where the baseline's windowed mean raw inverse depth falls in every window, "
+              "posecnn's does not, and the baseline's last/first ratio is below posecnn's (the paper's wording: the "
+              "scale \"decreases throughout each epoch\", with normalisation it \"stabilizes within a reasonable "
+              "range\"), or where the collapse guard stops the baseline. No collapse to zero is expected at this "
+              "budget (the paper's breaks before the 15th epoch).", ""]
     lines += [f"- {claim}: {verdict}" for claim, verdict in verdicts] + [""]
     return lines, verdicts
 

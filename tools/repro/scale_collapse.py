@@ -38,7 +38,10 @@ def run(ctx: Context) -> dict:
         scale_lines.append((label, steps, smoothed(scale, 25)))
         val = read_csv(state.out / "val_log.csv") if (state.out / "val_log.csv").is_file() else []
         val_lines.append((label, [r["step"] for r in val], [r.get("depth/abs_rel") for r in val]))
+        window = ctx.budget.checkpoint_every
+        windows = [sum(scale[i:i + window]) / len(scale[i:i + window]) for i in range(0, len(scale), window)]
         rows[label] = {"run": state.to_dict(), "scale_first": scale[:1], "scale_last": scale[-1:] if scale else [],
+                       "scale_windows": windows, "window_steps": window,
                        "scale_min": min(scale) if scale else None, "scale_max": max(scale) if scale else None,
                        "scale_at": {str(int(s)): v for s, v in zip(steps, scale, strict=True) if int(s) % 250 == 0},
                        "validation": val, **measure(ctx, state, trajectories=False)}

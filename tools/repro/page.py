@@ -63,6 +63,11 @@ def _mean_depth(rows: list[dict], key: str, *, real: bool) -> float | None:
     return sum(vals) / len(vals) if vals else None
 
 
+def _verdict_lines(rule: str, verdicts: list[tuple[str, str]]) -> list[str]:
+    """The rule a section's verdicts follow, then one bullet per verdict."""
+    return [f"Rule: {rule}", ""] + [f"- {claim}: {verdict}" for claim, verdict in verdicts] + [""]
+
+
 def _section_scale(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]:
     lines = ["## 1. Scale collapse without normalisation (paper Fig. 3)", ""]
     if doc is None:
@@ -98,12 +103,11 @@ def _section_scale(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]:
                 + (f"; the baseline was stopped by the guard at step {broke['step']} ({broke['error']})" if broke else ""))
         verdicts.append((f"Fig. 3, {anchor}: without eq. 7 the scale decreases throughout training, with it it "
                          "stabilises", ("holds" if holds else "not seen at this budget") + f": {text}"))
-    lines += ["Rule: the claim holds where the baseline's windowed mean raw inverse depth falls in every window, "
+    lines += _verdict_lines("the claim holds where the baseline's windowed mean raw inverse depth falls in every window, "
               "posecnn's does not, and the baseline's last/first ratio is below posecnn's (the paper's wording: the "
               "scale \"decreases throughout each epoch\", with normalisation it \"stabilizes within a reasonable "
               "range\"), or where the collapse guard stops the baseline. No collapse to zero is expected at this "
-              "budget (the paper's breaks before the 15th epoch).", ""]
-    lines += [f"- {claim}: {verdict}" for claim, verdict in verdicts] + [""]
+              "budget (the paper's breaks before the 15th epoch).", verdicts)
     return lines, verdicts
 
 
@@ -133,8 +137,7 @@ def _section_ddvo(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]:
         holds = d < n
         verdicts.append(("Supplement Fig. 1: DDVO reaches a better depth than the same DVO with its pose detached",
                          f"{'holds' if holds else 'does not hold here'}: abs rel {d:.3f} against {n:.3f} at the end"))
-    lines += ["Rule: the claim holds where DDVO's final abs rel on the clip is below the detached DVO's.", ""]
-    lines += [f"- {c}: {v}" for c, v in verdicts] + [""]
+    lines += _verdict_lines("the claim holds where DDVO's final abs rel on the clip is below the detached DVO's.", verdicts)
     return lines, verdicts
 
 
@@ -195,8 +198,7 @@ def _section_table1(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]
             verdicts.append(("the hybrid's gain over posecnn is DDVO's, not its extra steps",
                              f"{'holds' if gain else 'does not hold here'} (hybrid {score['hybrid']:.3f}, posecnn "
                              f"{score['posecnn']:.3f}, posecnn+ {score['posecnn+']:.3f} after the same extra steps)"))
-    lines += ["Rule: configurations are ranked by their mean abs rel over every evaluation sequence above.", ""]
-    lines += [f"- {c}: {v}" for c, v in verdicts] + [""]
+    lines += _verdict_lines("configurations are ranked by their mean abs rel over every evaluation sequence above.", verdicts)
     return lines, verdicts
 
 
@@ -240,9 +242,8 @@ def _section_snippets(doc: dict | None, table1: dict | None) -> tuple[list[str],
             verdicts.append((f"supplement section 2 on {seq}: better depth gives better DVO poses",
                              f"{'holds' if rho > 0.5 else 'does not hold here'}: rank correlation {rho:.2f} between "
                              f"the Table 1 models' abs rel and their snippet ATE ({listed})"))
-    lines += ["Rule: the claim holds on a sequence where the Table 1 models' abs rel and snippet ATE have a rank "
-              "correlation above 0.5 (a better depth map, a better pose).", ""]
-    lines += [f"- {c}: {v}" for c, v in verdicts] + [""]
+    lines += _verdict_lines("the claim holds on a sequence where the Table 1 models' abs rel and snippet ATE have a rank "
+              "correlation above 0.5 (a better depth map, a better pose).", verdicts)
     return lines, verdicts
 
 
@@ -275,8 +276,7 @@ def _section_moving(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]
                          f"{'holds' if car['abs_rel_car'] > 1.5 * car['abs_rel_rest'] else 'not seen here'}: abs rel "
                          f"{car['abs_rel_car']:.3f} on the car against {car['abs_rel_rest']:.3f} elsewhere "
                          f"(predicted/true depth on the car {car['depth_ratio_car']:.2f})"))
-    lines += ["Rule: the failure is seen where the car's abs rel is over 1.5x the rest's.", ""]
-    lines += [f"- {c}: {v}" for c, v in verdicts] + [""]
+    lines += _verdict_lines("the failure is seen where the car's abs rel is over 1.5x the rest's.", verdicts)
     return lines, verdicts
 
 

@@ -202,3 +202,42 @@ def test_ba_with_exact_depth_stays_close_to_the_front_end(synth_root) -> None:
     # frames). The issue's target is 1.1x; this bound catches a broken adjustment (one with a wrong
     # Jacobian sign drifts to metres).
     assert ate(mapped) <= 1.5 * ate(front)
+
+
+def test_the_marginal_prior_is_the_leaving_keyframes_information(window) -> None:
+    """Marginalising the oldest keyframe: for any offset of the others, the prior's energy equals
+    the leaving points' quadratic model minimised over those points (with the anchor held), and
+    it constrains every remaining pose."""
+    from vo.mapping.marginal import marginalize_oldest
+    from vo.mapping.solver import BLOCK
+
+    mapper = _mapper(window, config=BAConfig(points=120, window=6, marginalize=True), perturb_pose=1.0,
+                     perturb_depth=0.1)
+    ne, leaving = mapper.leaving_equations()
+    T, affine, scale = mapper._state()
+    indices = [k.index for k in mapper.keyframes]
+    prior = marginalize_oldest(ne, leaving, indices, T, affine, scale)
+    assert prior is not None and prior.indices == indices[1:]
+    pts = np.flatnonzero(leaving)
+    assert len(pts) > 10
+    H = np.block([[ne.Hcc, ne.Hcp[:, pts]], [ne.Hcp[:, pts].T, np.diag(ne.Hpp[pts])]])
+    b = np.concatenate([ne.bc, ne.bp[pts]])
+    C = ne.Hcc.shape[0]
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        dc = np.concatenate([np.zeros(BLOCK), 1e-3 * rng.standard_normal(C - BLOCK)])
+        Hpp, Hpc = H[C:, C:], H[C:, :C]
+        dp = np.linalg.solve(Hpp, -(b[C:] + Hpc @ dc))
+        x = np.concatenate([dc, dp])
+        full = b @ x + 0.5 * x @ H @ x
+        p0 = np.linalg.solve(Hpp, -b[C:])
+        base = b[C:] @ p0 + 0.5 * p0 @ Hpp @ p0  # the model's value at dc = 0
+        quad = prior.g @ dc[BLOCK:] + 0.5 * dc[BLOCK:] @ prior.H @ dc[BLOCK:]
+        assert quad == pytest.approx(full - base, rel=1e-6, abs=1e-9)
+    for slot in range(len(prior.indices)):
+        pose = prior.H[BLOCK * slot : BLOCK * slot + 6, BLOCK * slot : BLOCK * slot + 6]
+        assert np.linalg.eigvalsh(pose).min() > 0  # each remaining pose is constrained by it
+    mapper.keyframes.pop(0)
+    mapper.marginal = prior
+    T, affine, scale = mapper._state()
+    assert prior.energy([k.index for k in mapper.keyframes], T, affine, scale) == pytest.approx(0.0, abs=1e-9)

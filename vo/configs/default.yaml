@@ -75,6 +75,7 @@ ba:  # the local photometric bundle adjustment over the keyframe window (``vo.ma
   prior_scale: fixed  # fixed (every prior at scale 1), free (each keyframe's prior gets its own scale, tied by the overlap and scale_weight) or auto (free for relative-unit depth); free drifted on a synthetic world with the shipped model (ATE 1.06 m against 0.28 m fixed, 0.33 m without bundle adjustment).
   refine_depth: true  # rebuild each new keyframe's dense depth for the front end from the window's refined points projected into it (a smooth correction per 32-pixel cell); relative-unit depth only (correcting exact depth this way gave 1.77x the front end's ATE on a synthetic world).
   graph_information_scale: 1.0  # factor on the information of the oldest-to-newest relative pose handed to the pose graph; 0 adds none.
+  marginalize: false  # keep what a keyframe leaving the window says about the others as a Schur-complement prior (DSO's marginalisation, no first-estimate Jacobians); false drops it (docs/mapping.md measures both).
 rerun:  # the Rerun view.
   mode: "off"  # ``off``, ``save`` (write an .rrd, headless) or ``live`` (spawn or connect to a viewer).
   path: ""  # the .rrd file for ``save``; empty means ``OUT/NN.rrd``.

@@ -56,6 +56,8 @@ class BAConfig:
             carry the poses' errors gave 1.77x the front end's ATE on a synthetic world).
         graph_information_scale: factor on the information of the relative pose (oldest
             keyframe of the window to the newest) handed to the pose graph; 0 adds none.
+        marginalize: keep what a keyframe leaving the window says about the others as a
+            quadratic prior (:mod:`vo.mapping.marginal`); off: drop it.
     """
 
     enabled: bool = False
@@ -74,6 +76,7 @@ class BAConfig:
     prior_scale: str = "fixed"
     refine_depth: bool = True
     graph_information_scale: float = 1.0
+    marginalize: bool = False
 
     def __post_init__(self) -> None:
         if self.window < 2:

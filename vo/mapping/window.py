@@ -13,10 +13,11 @@ it carries the trajectory's frame and scale from the windows before. Every other
 has a scale of its own (relative-unit depth) or scale 1 (metric depth); the points that several
 keyframes see tie those scales together.
 
-Leaving the window: the oldest keyframe and its points are dropped, and the next one becomes the
-fixed anchor at its last estimate. This is simpler than DSO's marginalisation (a Schur-complement
-prior with first-estimate Jacobians): the information of the dropped keyframe is lost instead of
-kept as a prior; the pose graph keeps the long-range constraints.
+Leaving the window: the oldest keyframe and its points go, and the next one becomes the fixed
+anchor at its last estimate. With ``ba.marginalize`` what they said about the remaining keyframes
+is kept as a quadratic prior (:mod:`vo.mapping.marginal`, DSO's Schur-complement marginalisation
+without its first-estimate Jacobians); without it that information is dropped and only the pose
+graph keeps long-range constraints.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import numpy as np
 from vo.dvo import depth_edges
 from vo.geometry import se3_exp, se3_inverse
 from vo.mapping.config import BAConfig
+from vo.mapping.marginal import MarginalPrior, marginalize_oldest
 from vo.mapping.photometric import Evaluation, Observations, evaluate
 from vo.mapping.points import PATTERN, image_gradients, select_points
 from vo.mapping.solver import (
@@ -109,12 +111,15 @@ class LocalMapper:
         self.refine_depth = config.refine_depth and not metric
         self.keyframes: list[_Keyframe] = []
         self._history: list[tuple[float, int, int, int]] = []  # seconds, iterations, points, outliers
+        self.marginal: MarginalPrior | None = None
 
     def add_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, T_world_cam: np.ndarray) -> MapperUpdate:
         """Add a keyframe (its depth in the trajectory's unit, 0 = none), optimise the window."""
         start = time.perf_counter()
         cfg = self.config
         if len(self.keyframes) == cfg.window:
+            if cfg.marginalize:
+                self._marginalize_oldest()
             self.keyframes.pop(0)
         kf = self._make_keyframe(index, gray, depth, T_world_cam)
         self.keyframes.append(kf)
@@ -131,7 +136,9 @@ class LocalMapper:
         d = np.asarray(depth, dtype=np.float32)
         valid = np.isfinite(d) & (d > 0)
         edges = np.zeros_like(valid)
-        edges[1:-1, 1:-1] = depth_edges(np.where(valid, d, 0.0), 0.05)
+        # Edges of the 5x5 median of the depth: occlusion boundaries survive it, per-pixel noise
+        # (which would make every pixel an edge) does not.
+        edges[1:-1, 1:-1] = depth_edges(cv2.medianBlur(np.where(valid, d, 0.0).astype(np.float32), 5), 0.05)
         # The pattern reaches 2 pixels: keep it clear of depth edges (occlusion boundaries).
         valid &= cv2.dilate(edges.astype(np.uint8), np.ones((5, 5), np.uint8)) == 0
         share = max(1, self.config.points // self.config.window)
@@ -152,6 +159,35 @@ class LocalMapper:
         kf.active = np.ones(len(u), bool)
         kf.observed = np.zeros(len(u), np.int32)
         return kf
+
+    def _marginalize_oldest(self) -> None:
+        """Replace the marginal prior by what the oldest keyframe, its points and the old prior
+        leave on the others (:func:`vo.mapping.marginal.marginalize_oldest`)."""
+        ne, leaving = self.leaving_equations()
+        T, affine, scale = self._state()
+        self.marginal = marginalize_oldest(ne, leaving, self._indices(), T, affine, scale)
+
+    def leaving_equations(self) -> tuple[NormalEquations, np.ndarray]:
+        """The normal equations of what leaves with the oldest keyframe, at the current estimates:
+        its points' residuals in the other keyframes, their depth priors and the old marginal
+        prior; and the mask of those points. Residuals of other keyframes' points in the oldest
+        one are dropped, as DSO drops them."""
+        arrays = self._arrays()
+        leaving = arrays["active"] & (arrays["host"] == 0)
+        n = len(self.keyframes)
+        obs = Observations.all_pairs(arrays["host"], leaving, n)
+        T, affine, scale = self._state()
+        ev = evaluate(obs, arrays["rays"], arrays["inv_depth"], arrays["intensity"], arrays["gradient_weight"], T,
+                      affine, [k.images for k in self.keyframes], self.K, self.config.huber_delta, jacobians=True,
+                      min_scale=self.config.min_scale)
+        ne = photometric_equations(ev, obs, n, len(leaving))
+        add_depth_prior(ne, arrays["host"], arrays["inv_depth"], arrays["prior"], scale, self.prior_weight, leaving)
+        if self.marginal is not None:
+            self.marginal.add_to(ne, self._indices(), T, affine, scale)
+        return ne, leaving
+
+    def _indices(self) -> list[int]:
+        return [k.index for k in self.keyframes]
 
     # --- the problem as flat arrays ---------------------------------------------------------
 
@@ -197,16 +233,20 @@ class LocalMapper:
         cost = ev.cost + 0.5 * float(r @ r) + 0.5 * float(np.sum(scale_a * affine**2))
         if self.free_scale:
             cost += 0.5 * self.config.scale_weight * float(np.sum(np.diff(scale) ** 2))
+        if self.marginal is not None:
+            cost += self.marginal.energy(self._indices(), T, affine, scale)
         return ev, cost
 
-    def _equations(self, arrays: dict[str, np.ndarray], obs: Observations, ev: Evaluation, affine: np.ndarray,
-                   scale: np.ndarray, inv_depth: np.ndarray) -> NormalEquations:
+    def _equations(self, arrays: dict[str, np.ndarray], obs: Observations, ev: Evaluation, T: np.ndarray,
+                   affine: np.ndarray, scale: np.ndarray, inv_depth: np.ndarray) -> NormalEquations:
         ne = photometric_equations(ev, obs, len(self.keyframes), len(inv_depth))
         add_depth_prior(ne, arrays["host"], inv_depth, arrays["prior"], scale, self.prior_weight,
                         arrays["active"])
         add_affine_prior(ne, affine, _AFFINE_PRIOR_WEIGHT)
         if self.free_scale:
             add_scale_chain(ne, scale, self.config.scale_weight)
+        if self.marginal is not None:
+            self.marginal.add_to(ne, self._indices(), T, affine, scale)
         return ne
 
     def normal_equations(self, *, hold_poses: bool = False) -> tuple[NormalEquations, np.ndarray]:
@@ -216,7 +256,7 @@ class LocalMapper:
         obs = Observations.all_pairs(arrays["host"], arrays["active"], len(self.keyframes))
         T, affine, scale = self._state()
         ev, _ = self._evaluate(arrays, obs, T, affine, scale, arrays["inv_depth"], jacobians=True)
-        return self._equations(arrays, obs, ev, affine, scale, arrays["inv_depth"]), self._free(hold_poses)
+        return self._equations(arrays, obs, ev, T, affine, scale, arrays["inv_depth"]), self._free(hold_poses)
 
     def optimize(self, iterations: int | None = None, *, hold_poses: bool = False) -> dict[str, float]:
         """Levenberg-Marquardt over the window; writes the result back into the keyframes.
@@ -236,7 +276,7 @@ class LocalMapper:
         lam = 1e-4
         ne = None
         for _ in range(iterations or self.config.iterations):
-            ne = self._equations(arrays, obs, ev, affine, scale, inv_depth)
+            ne = self._equations(arrays, obs, ev, T, affine, scale, inv_depth)
             accepted = False
             for _attempt in range(4):
                 try:
@@ -261,7 +301,7 @@ class LocalMapper:
         stats["points"] = int(arrays["active"].sum())
         stats["residuals"] = int(ev.in_view.sum())
         stats["outliers"] = int(arrays["active"].sum() - sum(k.active.sum() for k in self.keyframes))
-        self._last = (arrays, obs, ev, affine, scale, inv_depth, free, ne)
+        self._last = (arrays, obs, ev, T, affine, scale, inv_depth, free, ne)
         return stats
 
     def _write_back(self, arrays: dict[str, np.ndarray], ev: Evaluation, obs: Observations, T: np.ndarray,
@@ -287,8 +327,8 @@ class LocalMapper:
         points and the other keyframes are marginalised (for the pose graph)."""
         if self.config.graph_information_scale <= 0 or len(self.keyframes) < 2 or not stats["iterations"]:
             return None
-        arrays, obs, ev, affine, scale, inv_depth, free, _ = self._last
-        ne = self._equations(arrays, obs, ev, affine, scale, inv_depth)
+        arrays, obs, ev, T, affine, scale, inv_depth, free, _ = self._last
+        ne = self._equations(arrays, obs, ev, T, affine, scale, inv_depth)
         S = reduced_camera_system(ne, free)
         slots = np.flatnonzero(free)
         new = BLOCK * (len(self.keyframes) - 1)

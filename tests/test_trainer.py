@@ -164,6 +164,33 @@ def test_resume_after_kill_is_bit_exact(trained, workdir: Path) -> None:
     assert [r.split(",")[:6] for r in rows_a] == [r.split(",")[:6] for r in rows_b]
 
 
+@pytest.mark.slow
+def test_sigterm_stops_with_a_checkpoint_of_the_current_step(trained, workdir: Path) -> None:
+    """A batch system's stop: the step finishes, its checkpoint is written (not only the last
+    periodic one), exit 3 says to resume, and --resume goes on from there."""
+    trained("posecnn")  # the cache exists
+    out = workdir / "stopped"
+    proc = subprocess.Popen(_cli(out, workdir, "schedule.steps=100000", "schedule.checkpoint_every=100000"),
+                            env=_run_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    log = out / "train_log.csv"
+    while not (log.is_file() and len(log.read_text().splitlines()) > 3):
+        assert proc.poll() is None and time.monotonic() < deadline, "training ended before it logged a step"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 3, stderr[-2000:]
+    saved = sorted((out / "checkpoints").glob("step_*.pt"))
+    assert len(saved) == 1 and 0 < int(saved[0].stem.split("_")[1]) < 100000
+    assert "stopped by SIGTERM" in stdout and "--resume" in stdout
+    assert json.loads((out / "summary.json").read_text())["stopped_by"] == "SIGTERM"
+    step = int(saved[0].stem.split("_")[1])
+    done = subprocess.run(_cli(out, workdir, "--resume", f"schedule.steps={step + 2}", "schedule.checkpoint_every=100000"),
+                          env=_run_env(), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (out / "checkpoints" / f"step_{step + 2:08d}.pt").is_file()
+
+
 def _nan_in(term: str):
     from training import trainer
 

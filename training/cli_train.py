@@ -5,6 +5,7 @@
     vo-train --config training/configs/posecnn.yaml --out runs/posecnn \
         data.root=/data/kitti_raw data.eigen_test_split=../shared/data/splits/eigen_test_files.txt
     vo-train --out runs/ddvo --resume                  # after a crash or kill -9: continues exactly
+    vo-train --out runs/ddvo --resume --time-limit 60  # an hour's work, then a checkpoint (exit 3)
     torchrun --nproc_per_node=4 -m training.cli_train --config ... --out ...   # multi-GPU / multi-node
 """
 
@@ -31,6 +32,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--deterministic", action="store_true",
                         help="deterministic algorithms and seeds (bit-exact reruns and resumes on CPU); same as schedule.deterministic=true")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in batch jobs)")
+    parser.add_argument("--time-limit", type=float, default=0.0, metavar="MIN",
+                        help="stop after this many minutes with a checkpoint (exit 3; --resume goes on); 0: no limit. "
+                        "Ctrl-C or SIGTERM also stop with a checkpoint after the current step (exit 3)")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. schedule.steps=1000")
     return parser
 
@@ -54,7 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     check_data_config(cfg.data, config=str(args.config or out / "config.yaml"))
     if args.deterministic:
         cfg = dataclasses.replace(cfg, schedule=dataclasses.replace(cfg.schedule, deterministic=True))
-    summary = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    if args.time_limit < 0:
+        raise ConfigError(f"--time-limit must be at least 0 minutes, got {args.time_limit:g}")
+    summary = train(cfg, out, resume=args.resume, progress=not args.no_progress,
+                    time_limit_s=args.time_limit * 60.0 if args.time_limit > 0 else None)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"trained {summary.steps} steps; checkpoint {summary.checkpoint}")
         if summary.last:
@@ -62,6 +69,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"mean inverse depth {summary.last['mean_inv_depth']:.4f}")
         for key, value in summary.validation.items():
             print(f"validation {key}: {value:.4f}")
+    if summary.time_limited or summary.stopped_by:
+        why = summary.stopped_by or f"the time limit ({args.time_limit:g} min)"
+        print(f"stopped by {why} at step {summary.steps} of {cfg.schedule.steps}, with a checkpoint; "
+              f"go on with: vo-train --out {out} --resume")
+        return 3
     return 0
 
 

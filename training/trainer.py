@@ -21,6 +21,7 @@ the end all ranks compare a digest of their weights.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -80,6 +81,7 @@ from training.nets.depth import INV_DEPTH_MIN, INV_DEPTH_SCALE
 from training.validation import load_validation_set, validate
 from vo.config import config_to_dict, git_revision, save_run_config
 from vo.errors import ConfigError, DataError, ModelError
+from vo.stop_flag import StopFlag
 from vo.trajectory_io import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -98,6 +100,7 @@ class TrainSummary:
     validation: dict[str, float] = field(default_factory=dict)
     weight_digests: list[str] = field(default_factory=list)
     time_limited: bool = False  # stopped by ``time_limit_s`` before the configured steps (resume to go on)
+    stopped_by: str | None = None  # SIGINT or SIGTERM stopped it (with a checkpoint; resume to go on)
 
 
 def seed_everything(seed: int) -> None:
@@ -312,7 +315,9 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, *, resume: bool = False,
         progress: show a tqdm bar (rank 0).
         time_limit_s: stop after the first step that ends this many seconds after the loop started,
             with a checkpoint of that step (a later ``resume`` goes on to ``schedule.steps``);
-            single-process runs only. None: no limit.
+            single-process runs only. None: no limit. A first Ctrl-C or SIGTERM (single-process
+            runs) does the same: the step finishes, a checkpoint is written, ``stopped_by`` says
+            which signal; a second one stops at once (the last periodic checkpoint stays).
 
     Raises:
         NonFiniteLossError, DepthCollapseError, DepthSaturationError: the guards (the last checkpoint
@@ -400,6 +405,10 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
                disable=not (progress and ctx.is_main))
     started = time.perf_counter()
     out_of_time = False
+    flag = StopFlag("step")
+    signals = contextlib.ExitStack()
+    if not ctx.distributed:  # ranks would stop at different steps
+        signals.enter_context(flag.installed())
     try:
         while step < total_steps and not out_of_time:
             epoch, in_epoch = divmod(step, steps_per_epoch)
@@ -440,8 +449,8 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
             bar.set_postfix(loss=f"{last['total']:.4f}", inv_depth=f"{mean_inv_depth:.3f}")
             collapse.update(step, mean_inv_depth)
             saturation.update(step, mean_inv_depth, inv_depth_std)
-            out_of_time = time_limit_s is not None and step < total_steps and \
-                time.perf_counter() - started >= time_limit_s
+            out_of_time = step < total_steps and (flag.stop or (
+                time_limit_s is not None and time.perf_counter() - started >= time_limit_s))
             if ctx.is_main and (step % s.checkpoint_every == 0 or step == total_steps or out_of_time):
                 payload = _checkpoint_payload(cfg, depth_net, strategy, optimizer, step, steps_per_epoch,
                                               global_batch, len(dataset), collapse, saturation)
@@ -452,6 +461,7 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
                 logger.validation(step, validation)
                 log.info("step %d validation: %s", step, ", ".join(f"{k} {v:.4f}" for k, v in validation.items()))
     finally:
+        signals.close()
         bar.close()
         if logger is not None:
             logger.close()
@@ -460,9 +470,12 @@ def _train(cfg: TrainConfig, out_dir: Path, ctx: DistContext, *, resume: bool, p
     if len(set(digests)) > 1:
         raise TrainingError(f"the {ctx.world_size} ranks ended with different weights (digests {digests})")
     final = step_checkpoints(ckpt_dir)[-1][1] if ctx.is_main and step_checkpoints(ckpt_dir) else None
-    summary = TrainSummary(out_dir, step, final, last, validation, digests, time_limited=out_of_time)
+    stopped_by = flag.signal if flag.stop and out_of_time else None
+    summary = TrainSummary(out_dir, step, final, last, validation, digests,
+                           time_limited=out_of_time and stopped_by is None, stopped_by=stopped_by)
     if ctx.is_main:
         doc = {"steps": step, "world_size": ctx.world_size, "checkpoint": str(final) if final else None,
-               "last": last, "validation": validation, "weight_digests": digests, "time_limited": out_of_time}
+               "last": last, "validation": validation, "weight_digests": digests,
+               "time_limited": summary.time_limited, "stopped_by": stopped_by}
         atomic_write_text(out_dir / "summary.json", json.dumps(doc, indent=2))
     return summary

@@ -17,8 +17,6 @@ import contextlib
 import dataclasses
 import logging
 import shutil
-import signal
-import threading
 import time
 import traceback
 from collections.abc import Iterator
@@ -46,6 +44,7 @@ from vo.mapping import LocalMapper
 from vo.outputs import StagedOutputDir, write_json, write_map_ply, write_trajectories
 from vo.pose_buffer import PoseBuffer
 from vo.run_config import RunConfig
+from vo.stop_flag import StopFlag
 from vo.tracking import TrackedFrame, Tracker
 from vo.trajectory_io import Trajectory
 
@@ -274,34 +273,6 @@ class RunResult:
     stopped_by: str | None = None
 
 
-class _StopFlag:
-    """Set by the first Ctrl-C (SIGINT) or SIGTERM while installed (a batch system's stop); a
-    second one raises KeyboardInterrupt (the loop stops at once; what was tracked is still kept)."""
-
-    def __init__(self) -> None:
-        self.stop = False
-        self.signal: str | None = None
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.stop:
-            raise KeyboardInterrupt
-        self.stop = True
-        self.signal = signal.Signals(signum).name
-        log.warning("%s: finishing after this frame (again to stop at once)", self.signal)
-
-    @contextlib.contextmanager
-    def installed(self) -> Iterator[_StopFlag]:
-        if threading.current_thread() is not threading.main_thread():
-            yield self
-            return
-        previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            yield self
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-
-
 def _trajectory(poses: np.ndarray, frames: FrameLog) -> Trajectory:
     """(N, 4, 4) poses of ``frames`` re-expressed relative to the first one (``T_world_cam[0] = I``)."""
     T = se3_inverse(poses[0])[None] @ poses
@@ -334,7 +305,7 @@ def run_pipeline(
     bar = tqdm(total=total or None, unit="frame", disable=not progress, dynamic_ncols=True)
     start = time.perf_counter()
     frames_iter = source.stream()
-    with _StopFlag().installed() as flag, bar:
+    with StopFlag("frame").installed() as flag, bar:
         try:
             while limit is None or len(loop.frames) + loop.skipped_before_start < limit:
                 if flag.stop:

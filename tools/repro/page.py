@@ -58,6 +58,14 @@ def _run_line(run: dict) -> str:
     return f"{run['done_steps']}/{run['steps']} steps, {state}, {run['train_s'] / 60:.0f} min"
 
 
+#: Relative difference of two mean abs rel figures below which one seed cannot rank them.
+TIE = 0.02
+
+
+def _mean(values: list[float]) -> float:
+    return sum(values) / len(values)
+
+
 def _mean_depth(rows: list[dict], key: str, *, real: bool) -> float | None:
     vals = [r[key]["abs_rel"] for r in rows if (r["reference"] == "stereo") == real]
     return sum(vals) / len(vals) if vals else None
@@ -167,7 +175,7 @@ def _section_table1(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]
               "snippet ATE of the supplement's protocol: each 5-frame snippet tracked on its own, per-snippet scale):", "",
               "| configuration | " + " | ".join(f"{s['sequence']}: ATE Sim(3) m / failed | snippet ATE m"
                                                 for s in next(iter(doc["rows"].values())).get("vo_run", [])) + " |",
-              "|---|" + "---|" * len(next(iter(doc["rows"].values())).get("vo_run", []))]
+              "|---|" + "---|---|" * len(next(iter(doc["rows"].values())).get("vo_run", []))]
     for name, row in doc["rows"].items():
         cells = []
         for run, snip in zip(row.get("vo_run", []), row.get("snippets", []), strict=True):
@@ -175,30 +183,43 @@ def _section_table1(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines.append("")
     lines += [f"- {name}: {_run_line(row['run'])}" for name, row in doc["rows"].items()] + [""]
+    score = {name: _mean([d["model"]["abs_rel"] for d in row["depth"]]) for name, row in doc["rows"].items()}
+    worlds = {name: _mean_depth(row["depth"], "model", real=False) for name, row in doc["rows"].items()}
+    real = {name: _mean_depth(row["depth"], "model", real=True) for name, row in doc["rows"].items()}
+
+    def order(values: dict[str, float | None]) -> str:
+        known = {k: v for k, v in values.items() if v is not None}
+        return " < ".join(f"{n} {known[n]:.3f}" for n in sorted(known, key=known.get))
+
+    def better(a: str, b: str) -> str:
+        """Whether ``a`` beats ``b`` on the mean abs rel, with ties called as such."""
+        x, y = score[a], score[b]
+        if abs(x - y) <= TIE * min(x, y):
+            return f"too close to call here (within {100 * TIE:.0f} %)"
+        return "holds" if x < y else "does not hold here"
+
     verdicts = []
-    score = {}
-    for name, row in doc["rows"].items():
-        vals = [d["model"]["abs_rel"] for d in row["depth"]]
-        score[name] = sum(vals) / len(vals)
     paper_four = [n for n in ("baseline", "posecnn", "ddvo", "hybrid") if n in score]
     if len(paper_four) == 4:
         best = min(paper_four, key=score.get)
-        order = " < ".join(f"{n} {score[n]:.3f}" for n in sorted(score, key=score.get))
+        runner_up = min((n for n in paper_four if n != "hybrid"), key=score.get)
+        hybrid_best = "holds" if best == "hybrid" else "does not hold here"
+        if hybrid_best == "holds" or abs(score["hybrid"] - score[best]) <= TIE * score[best]:
+            hybrid_best = better("hybrid", runner_up if best == "hybrid" else best)
         verdicts.append(("Table 1: Pose-CNN + DDVO (hybrid) is the best configuration",
-                         f"{'holds' if best == 'hybrid' else 'does not hold here'} (mean abs rel over the evaluation "
-                         f"sequences: {order})"))
+                         f"{hybrid_best} (mean abs rel over the evaluation sequences: {order(score)}; held-out worlds "
+                         f"alone: {order(worlds)}; real 06 alone: {order(real)})"))
         verdicts.append(("Table 1: DDVO alone is behind Pose-CNN",
-                         f"{'holds' if score['ddvo'] > score['posecnn'] else 'does not hold here'} (ddvo "
-                         f"{score['ddvo']:.3f}, posecnn {score['posecnn']:.3f})"))
+                         f"{better('posecnn', 'ddvo')} (ddvo {score['ddvo']:.3f}, posecnn {score['posecnn']:.3f})"))
         verdicts.append(("Table 1: normalisation (posecnn) beats the baseline",
-                         f"{'holds' if score['posecnn'] < score['baseline'] else 'does not hold here'} (posecnn "
-                         f"{score['posecnn']:.3f}, baseline {score['baseline']:.3f})"))
+                         f"{better('posecnn', 'baseline')} (posecnn {score['posecnn']:.3f}, baseline "
+                         f"{score['baseline']:.3f})"))
         if "posecnn+" in score:
-            gain = score["hybrid"] < score["posecnn"] and score["hybrid"] < score["posecnn+"]
             verdicts.append(("the hybrid's gain over posecnn is DDVO's, not its extra steps",
-                             f"{'holds' if gain else 'does not hold here'} (hybrid {score['hybrid']:.3f}, posecnn "
+                             f"{better('hybrid', 'posecnn+')} (hybrid {score['hybrid']:.3f}, posecnn "
                              f"{score['posecnn']:.3f}, posecnn+ {score['posecnn+']:.3f} after the same extra steps)"))
-    lines += _verdict_lines("configurations are ranked by their mean abs rel over every evaluation sequence above.", verdicts)
+    lines += _verdict_lines(f"configurations are ranked by their mean abs rel over every evaluation sequence above "
+                            f"(one seed each: a difference of {100 * TIE:.0f} % or less is called too close).", verdicts)
     return lines, verdicts
 
 

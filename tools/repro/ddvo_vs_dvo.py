@@ -46,8 +46,10 @@ def _clip_sequence(ctx: Context) -> Sequence:
 
     frames, _ = _clip(ctx)
     b = ctx.budget
+    # The trainer renders a training world with seed int(world) (training.data.clips); the default
+    # seed would render (and leave in the shared cache) a different world under the same id.
     root = ensure_sequence(b.synthetic_root(), CLIP_WORLD, frames=frames, width=b.width, height=b.height,
-                           progress=False)
+                           seed=int(CLIP_WORLD), progress=False)
     return Sequence(f"vo-synth {CLIP_WORLD} (the training clip)", root, CLIP_WORLD, 2, "gt", frames)
 
 
@@ -69,6 +71,7 @@ def run(ctx: Context) -> dict:
         finals[label] = state.last_checkpoint
         rows[label] = {"run": state.to_dict(), "loss_first": log[0]["total"] if log else None,
                        "loss_last_mean10": float(np.mean([r["total"] for r in log[-10:]])) if log else None,
+                       "loss_curve": {"step": loss_lines[-1][1], "loss_mean10": [float(x) for x in loss_lines[-1][2]]},
                        "depth_curve": curve, "final": curve[-1] if curve else None}
     constant = rows[next(iter(rows))]["final"]["constant_abs_rel"] if rows else None
     if constant is not None:

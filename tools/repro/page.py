@@ -60,6 +60,8 @@ def _run_line(run: dict) -> str:
 
 #: Relative difference of two mean abs rel figures below which one seed cannot rank them.
 TIE = 0.02
+#: A depth that beats a constant depth by less than this (relative abs rel) has learnt too little to compare.
+DEPTH_GAIN = 0.05
 
 
 def _mean(values: list[float]) -> float:
@@ -139,13 +141,40 @@ def _section_ddvo(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]:
                      f"{_f(best['abs_rel']) if best else '-'} ({best['step'] if best else '-'}) | "
                      f"{_f(row['final']['constant_abs_rel']) if row['final'] else '-'} |")
     lines += [""] + [f"![{name}]({Path('reproduction') / name})" for name in doc["figures"]] + [""]
-    d, n = finals.get("DDVO"), finals.get("DVO (pose detached)")
     verdicts = []
-    if d is not None and n is not None:
-        holds = d < n
-        verdicts.append(("Supplement Fig. 1: DDVO reaches a better depth than the same DVO with its pose detached",
-                         f"{'holds' if holds else 'does not hold here'}: abs rel {d:.3f} against {n:.3f} at the end"))
-    lines += _verdict_lines("the claim holds where DDVO's final abs rel on the clip is below the detached DVO's.", verdicts)
+    ddvo, dvo = doc["rows"].get("DDVO"), doc["rows"].get("DVO (pose detached)")
+    if ddvo and dvo and ddvo.get("loss_curve") and dvo["loss_last_mean10"] is not None:
+        target = dvo["loss_last_mean10"]
+        curve = ddvo["loss_curve"]
+        above = [i for i, v in enumerate(curve["loss_mean10"]) if v > target]  # from then on it stays below
+        reached = int(curve["step"][above[-1] + 1]) if above and above[-1] + 1 < len(curve["step"]) else None
+        lower = ddvo["loss_last_mean10"] < (1 - TIE) * target
+        other = dict(zip(dvo["loss_curve"]["step"], dvo["loss_curve"]["loss_mean10"], strict=True)) \
+            if dvo.get("loss_curve") else {}
+        pairs = [(v, other[st]) for st, v in zip(curve["step"], curve["loss_mean10"], strict=True) if st in other]
+        ahead = sum(a < b for a, b in pairs) / len(pairs) if pairs else None
+        verdicts.append(("Supplement Fig. 1: DDVO converges faster and to a lower loss than DVO",
+                         f"{'holds' if lower else 'does not hold here'}: final loss {ddvo['loss_last_mean10']:.4f} "
+                         f"against {target:.4f}" + (f"; DDVO's running mean stays below DVO's final loss from step {reached} of "
+                                                    f"{doc['clip']['steps']}" if reached and lower else "")
+                         + (f"; at the same step DDVO's running mean is the lower one at {100 * ahead:.0f} % of the "
+                            "steps" if ahead is not None else "")))
+    d, n = finals.get("DDVO"), finals.get("DVO (pose detached)")
+    constant = ddvo["final"]["constant_abs_rel"] if ddvo and ddvo["final"] else None
+    if d is not None and n is not None and constant is not None:
+        if min(d, n) > (1 - DEPTH_GAIN) * constant:
+            verdict = (f"cannot be told here: neither run's depth beats a constant depth by more than "
+                       f"{100 * DEPTH_GAIN:.0f} % (abs rel {d:.3f} and {n:.3f}, constant {constant:.3f})")
+        elif abs(d - n) <= TIE * min(d, n):
+            verdict = f"too close to call here (abs rel {d:.3f} against {n:.3f})"
+        else:
+            verdict = f"{'holds' if d < n else 'does not hold here'}: abs rel {d:.3f} against {n:.3f} at the end"
+        verdicts.append(("Supplement Fig. 1: DDVO reaches a better depth than DVO (which 'stucks in a poor local "
+                         "minimum')", verdict))
+    lines += _verdict_lines(f"the loss claim holds where DDVO's final loss (mean of the last 10 steps) is more than "
+                            f"{100 * TIE:.0f} % below DVO's; the depth claim where DDVO's final abs rel on the clip "
+                            f"is below DVO's, once either run is more than {100 * DEPTH_GAIN:.0f} % better than a "
+                            "constant depth.", verdicts)
     return lines, verdicts
 
 

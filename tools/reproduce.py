@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train on synthetic worlds only and leave the real clip out (for a machine without ../shared)")
     p.add_argument("--kitti-root", type=Path, default=SHARED / "kitti",
                    help="KITTI odometry root holding the real clip 06 (default ../shared/data/kitti)")
+    p.add_argument("--real-seqs", nargs="+", default=["06"], metavar="NN",
+                   help="KITTI odometry sequences under --kitti-root to evaluate on (camera 0 against SGBM stereo; "
+                        "default 06, the shared clip; e.g. 09 10 for the supplement's pose table)")
     p.add_argument("--kitti-raw", type=Path, default=SHARED / "kitti_raw",
                    help="KITTI raw root of the real training drive (default ../shared/data/kitti_raw)")
     p.add_argument("--runs", type=Path, default=RUNS, help="training runs (default runs/repro)")
@@ -70,8 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _check_inputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
     if args.no_real:
         return None, None
-    missing = [f"{path} ({what})" for path, what in ((args.kitti_root / "sequences" / "06", "the real clip 06"),
-                                                    (args.kitti_raw, "the real training drive")) if not path.exists()]
+    needed = [(args.kitti_root / "sequences" / seq, f"the real sequence {seq}") for seq in args.real_seqs]
+    missing = [f"{path} ({what})" for path, what in (*needed, (args.kitti_raw, "the real training drive"))
+               if not path.exists()]
     if missing:
         raise SystemExit(f"error: not found: {'; '.join(missing)}. Point --kitti-root / --kitti-raw at them, or "
                          "pass --no-real to train on synthetic worlds only")
@@ -95,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         budget = quick_budget(budget, args.cache / "synthetic")
     trainer = Trainer(budget, real_root=kitti_raw, time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
                       runs=args.runs, progress=not args.no_progress)
-    ctx = Context(trainer, args.cache, kitti_root, args.results, args.quick)
+    ctx = Context(trainer, args.cache, kitti_root, args.results, args.quick, real_seqs=tuple(args.real_seqs))
     for name in names:
         print(f"== {name}", flush=True)
         try:

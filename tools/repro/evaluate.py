@@ -45,7 +45,7 @@ def eval_world_root(cache: Path, frames: int = EVAL_FRAMES) -> Path:
 
 
 def evaluation_sequences(cache: Path, kitti_root: Path | None, worlds: tuple[str, ...] = EVAL_WORLDS,
-                         frames: int = EVAL_FRAMES) -> list[Sequence]:
+                         frames: int = EVAL_FRAMES, real_seqs: tuple[str, ...] = (REAL_SEQ,)) -> list[Sequence]:
     """The held-out worlds (rendered into ``cache`` on first use) and, where it exists, the real clip."""
     from vo.data.synth import ensure_sequence
 
@@ -55,7 +55,7 @@ def evaluation_sequences(cache: Path, kitti_root: Path | None, worlds: tuple[str
         ensure_sequence(root, world, frames=frames, progress=False)
         out.append(Sequence(f"vo-synth {world}", root, world, 2, "gt", frames))
     if kitti_root is not None:
-        out.append(Sequence(f"KITTI {REAL_SEQ} (real)", kitti_root, REAL_SEQ, REAL_CAMERA, "stereo"))
+        out += [Sequence(f"KITTI {seq} (real)", kitti_root, seq, REAL_CAMERA, "stereo") for seq in real_seqs]
     return out
 
 

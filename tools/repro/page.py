@@ -341,8 +341,7 @@ UNTESTABLE = [
      "vo-train --config training/configs/posecnn.yaml data.source=cityscapes data.root=/data/cityscapes, then "
      "fine-tune on KITTI raw as above with model.init_checkpoint"),
     ("the supplement's pose table on KITTI odometry 09 and 10 (not in ../shared)",
-     "python tools/reproduce.py snippets --kitti-root /data/kitti_odometry (after pointing the snippet sequences at "
-     "09 and 10)"),
+     "python tools/reproduce.py snippets --kitti-root /data/kitti_odometry --real-seqs 09 10"),
 ]
 
 

@@ -247,6 +247,7 @@ class Context:
     kitti_root: Path | None  # the real odometry clip 06 (None: not available, its rows are left out)
     results: Path = RESULTS
     quick: bool = False  # the test suite's tiny setting (figures mean little; the page says so)
+    real_seqs: tuple[str, ...] = ("06",)  # KITTI odometry sequences in kitti_root to evaluate on (camera 0, stereo)
 
     @property
     def budget(self) -> Budget:

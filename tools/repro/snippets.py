@@ -38,9 +38,9 @@ def _depths(ctx: Context) -> dict[str, str]:
 
 def run(ctx: Context) -> dict:
     """Track every snippet with every depth on every sequence; write ``snippets.json`` and a bar chart."""
-    seqs = [s for s in evaluation_sequences(ctx.cache, ctx.kitti_root, **({"worlds": ("01",), "frames": 12}
-                                                                         if ctx.quick else {}))
-            if s.seq in ("01", "02", "06")]
+    sizes = {"worlds": ("01",), "frames": 12} if ctx.quick else {}
+    seqs = [s for s in evaluation_sequences(ctx.cache, ctx.kitti_root, real_seqs=ctx.real_seqs, **sizes)
+            if s.seq in ("01", "02", *ctx.real_seqs)]
     rows = []
     for seq in seqs:
         for label, spec in _depths(ctx).items():

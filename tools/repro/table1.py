@@ -45,7 +45,7 @@ def specs(ctx: Context) -> dict[str, RunSpec]:
 
 def measure(ctx: Context, state: RunState, *, trajectories: bool = True) -> dict:
     """Depth on every evaluation sequence; with ``trajectories`` also the snippet protocol and vo-run."""
-    seqs = evaluation_sequences(ctx.cache, ctx.kitti_root, **_eval_sizes(ctx))
+    seqs = evaluation_sequences(ctx.cache, ctx.kitti_root, real_seqs=ctx.real_seqs, **_eval_sizes(ctx))
     ckpt = state.last_checkpoint
     out = {"depth": [cached(state, f"depth_{s.seq}", lambda s=s: depth_metrics(ckpt, s)) for s in seqs]}
     if trajectories:

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from repro.evaluate import Sequence, vo_run, write_json
+from repro.figures import plot_bars
 from repro.recipe import Context, RunSpec
 
 TRAIN_WORLD = "91"  # a training id (50-99)
@@ -87,7 +88,7 @@ def run(ctx: Context) -> dict:
     clip_roots = {m: _render(ctx.cache / f"clip_{'moving' if m else 'static'}_{frames}", TRAIN_WORLD, frames,
                              b.width, b.height, m) for m in (False, True)}
     masks = _car_mask(clip_roots[False], clip_roots[True], TRAIN_WORLD)
-    training = {}
+    training, checkpoints = {}, {}
     for moving in (True, False):
         label = "trained with the car" if moving else "trained without it"
         spec = RunSpec(f"moving_{'car' if moving else 'static'}", "posecnn.yaml", (
@@ -97,6 +98,7 @@ def run(ctx: Context) -> dict:
         state = ctx.trainer.ensure(spec)
         training[label] = {"run": state.to_dict(),
                            **region_errors(state.last_checkpoint, clip_roots[True], TRAIN_WORLD, masks)}
+        checkpoints[label] = state.last_checkpoint
     car_pixels = float(np.mean([m.mean() for m in masks]))
     worlds = {m: _render(ctx.cache / f"{'moving' if m else 'worlds'}_{world_frames}", EVAL_WORLD, world_frames,
                          416, 128, m) for m in (False, True)}
@@ -111,5 +113,54 @@ def run(ctx: Context) -> dict:
     doc = {"experiment": "moving_object", "quick": ctx.quick, "budget": b.describe(),
            "clip": {"world": TRAIN_WORLD, "frames": frames, "steps": steps, "car_pixel_share": car_pixels},
            "training": training, "vo_run": runs}
+    doc["figures"] = [_bars(ctx.results / "moving_object.png", doc).name,
+                      _depth_figure(ctx.results / "moving_object_depth.png", clip_roots[True], masks, checkpoints).name]
     write_json(ctx.results / "moving_object.json", doc)
     return doc
+
+
+def _bars(path: Path, doc: dict) -> Path:
+    """Abs rel on the car and elsewhere for both models; vo-run's ATE with and without the car."""
+    training = doc["training"]
+    labels = list(training)
+    panels = [{"title": "depth on the frames with the car (median scaling)", "ylabel": "abs rel",
+               "groups": ["on the car", "elsewhere"],
+               "series": [(label, [training[label]["abs_rel_car"], training[label]["abs_rel_rest"]]) for label in labels]}]
+    runs = doc["vo_run"]
+    groups = list(dict.fromkeys(f"{r['depth']}, {r['config'].split(' (')[0]}" for r in runs))
+    series = []
+    for moving in (False, True):
+        by = {f"{r['depth']}, {r['config'].split(' (')[0]}": r["ate_sim3_m"] for r in runs if r["moving_object"] == moving}
+        series.append(("with the car" if moving else "without the car", [by.get(g) for g in groups]))
+    panels.append({"title": "vo-run ATE after Sim(3) on a held-out world", "ylabel": "m (log)", "groups": groups,
+                   "series": series, "log": True})
+    return plot_bars(path, panels, "A moving object (paper section 5.2)")
+
+
+def _depth_figure(path: Path, clip: Path, masks: list[np.ndarray], checkpoints: dict[str, Path]) -> Path:
+    """The clip's frame where the car is largest: image with the car outlined, rendered and predicted inverse depth."""
+    import cv2
+    import matplotlib.pyplot as plt
+
+    from training.depth_predict import load_predictor
+    from vo.data.images import to_rgb
+    from vo.data.kitti import KittiOdometrySequence
+
+    index = int(np.argmax([m.sum() for m in masks]))
+    frame = list(KittiOdometrySequence(clip, TRAIN_WORLD, camera=2, with_depth=True))[index]
+    image = to_rgb(frame.image).copy()
+    contours, _ = cv2.findContours(masks[index].astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(image, contours, -1, (255, 0, 0), 1)
+    panels = [("frame with the car (outlined)", image, None),
+              ("rendered inverse depth", np.where(frame.depth > 0, 1.0 / np.maximum(frame.depth, 1e-6), np.nan), "magma")]
+    panels += [(f"predicted inverse depth, {label}", load_predictor(ckpt, "cpu")(to_rgb(frame.image)), "magma")
+               for label, ckpt in checkpoints.items()]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(6, 1.9 * len(panels)))
+    for ax, (title, data, cmap) in zip(axes, panels, strict=True):
+        ax.imshow(data, cmap=cmap)
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -212,6 +212,8 @@ def _section_table1(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines.append("")
     lines += [f"- {name}: {_run_line(row['run'])}" for name, row in doc["rows"].items()] + [""]
+    if doc.get("figure"):
+        lines += [f"![Table 1 figures]({Path('reproduction') / doc['figure']})", ""]
     score = {name: _mean([d["model"]["abs_rel"] for d in row["depth"]]) for name, row in doc["rows"].items()}
     worlds = {name: _mean_depth(row["depth"], "model", real=False) for name, row in doc["rows"].items()}
     real = {name: _mean_depth(row["depth"], "model", real=True) for name, row in doc["rows"].items()}
@@ -319,6 +321,8 @@ def _section_moving(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]
             lines.append(f"| {depth} | {config} | " + " | ".join(
                 f"{_f(c['ate_sim3_m'])} ({c['failed']})" if c else "-" for c in cell.values()) + " |")
     lines.append("")
+    lines += [f"![{name}]({Path('reproduction') / name})" for name in doc.get("figures", [])]
+    lines += [""] if doc.get("figures") else []
     verdicts = []
     car = doc["training"].get("trained with the car")
     if car and car["abs_rel_car"] is not None:
@@ -326,7 +330,26 @@ def _section_moving(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]
                          f"{'holds' if car['abs_rel_car'] > 1.5 * car['abs_rel_rest'] else 'not seen here'}: abs rel "
                          f"{car['abs_rel_car']:.3f} on the car against {car['abs_rel_rest']:.3f} elsewhere "
                          f"(predicted/true depth on the car {car['depth_ratio_car']:.2f})"))
-    lines += _verdict_lines("the failure is seen where the car's abs rel is over 1.5x the rest's.", verdicts)
+    ate = {(r["depth"], r["config"], r["moving_object"]): r["ate_sim3_m"] for r in doc["vo_run"]}
+
+    def growth(config: str) -> float | None:
+        a, b = ate.get(("gt", config, True)), ate.get(("gt", config, False))
+        return None if a is None or not b else a / b
+
+    configs = list(dict.fromkeys(r["config"] for r in doc["vo_run"]))
+    huber, lsq = (growth(c) for c in configs[:2]) if len(configs) >= 2 else (None, None)
+    if huber is not None and lsq is not None:
+        verdicts.append(("vo-run: the robust (Huber) weights limit what the car does to the trajectory (exact depth)",
+                         f"{'holds' if huber < lsq else 'not seen here'}: ATE x{huber:.1f} with the car under "
+                         f"{configs[0]}, x{lsq:.1f} under {configs[1]}"))
+    if len(configs) >= 3 and huber is not None and growth(configs[2]) is not None:
+        ba = growth(configs[2])
+        verdicts.append(("vo-run: the bundle adjustment (its outlier points dropped) limits it further (exact depth)",
+                         f"{'holds' if ba < huber * (1 - TIE) else 'not seen here'}: ATE x{ba:.1f} with the car "
+                         f"with the bundle adjustment, x{huber:.1f} without"))
+    lines += _verdict_lines("the failure is seen where the car's abs rel is over 1.5x the rest's; in vo-run, a back end "
+                            "limits the car where its ATE grows less with the car than the other's (ground-truth "
+                            "depth, so that only the car differs).", verdicts)
     return lines, verdicts
 
 

@@ -11,6 +11,8 @@ protocol, and with whole ``vo-run`` trajectories (ATE after Sim(3)).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from repro.evaluate import (
     depth_metrics,
     evaluation_sequences,
@@ -19,6 +21,7 @@ from repro.evaluate import (
     vo_run,
     write_json,
 )
+from repro.figures import plot_bars
 from repro.recipe import Context, RunSpec, RunState, cached
 
 #: Paper Table 1 (KITTI Eigen split, trained on KITTI raw "K (M)", 416x128, full-width networks).
@@ -50,7 +53,7 @@ def measure(ctx: Context, state: RunState, *, trajectories: bool = True) -> dict
     out = {"depth": [cached(state, f"depth_{s.seq}", lambda s=s: depth_metrics(ckpt, s)) for s in seqs]}
     if trajectories:
         onnx = export_model(ckpt, state.out / "model.onnx")
-        track = [s for s in seqs if s.seq in ("01", "02", "06")]
+        track = [s for s in seqs if s.seq in ("01", "02", *ctx.real_seqs)]
         out["snippets"] = [cached(state, f"snippets_{s.seq}", lambda s=s: snippet_protocol(str(onnx), s))
                            for s in track]
         out["vo_run"] = [cached(state, f"vo_run_{s.seq}", lambda s=s: vo_run(str(onnx), s, state.out / f"vo_run_{s.seq}"))
@@ -72,6 +75,30 @@ def run(ctx: Context) -> dict:
            "hybrid_split": f"posecnn {ctx.budget.steps} steps, then {ctx.budget.hybrid_steps} hybrid steps "
                            f"(posecnn+: the same {ctx.budget.hybrid_steps} steps with the Pose-CNN)",
            "paper": PAPER, "rows": rows}
+    doc["figure"] = figure(ctx.results / "table1.png", doc).name
     write_json(ctx.results / "table1.json", doc)
     return doc
+
+
+def figure(path: Path, doc: dict) -> Path:
+    """Abs rel per evaluation sequence and configuration (a constant depth dashed), and the
+    snippet ATE and full ATE of each configuration's trajectories."""
+    rows = doc["rows"]
+    seqs = list(dict.fromkeys(d["sequence"] for row in rows.values() for d in row["depth"]))
+
+    def per_seq(row: dict, key: str, values: str = "model") -> list[float | None]:
+        by = {d["sequence"]: d[values]["abs_rel"] for d in row["depth"]}
+        return [by.get(s) for s in seqs]
+
+    first = next(iter(rows.values()))
+    panels = [{"title": "single-image depth: abs rel (median scaling)", "ylabel": "abs rel", "groups": seqs,
+               "series": [(name, per_seq(row, "abs_rel")) for name, row in rows.items()],
+               "lines": [("constant depth", per_seq(first, "abs_rel", "constant"))]}]
+    tracked = [r["sequence"] for r in first.get("vo_run", [])]
+    if tracked:
+        panels.append({"title": "5-frame snippet ATE (per-snippet scale)", "ylabel": "m", "groups": tracked,
+                       "series": [(name, [s["mean_m"] for s in row.get("snippets", [])]) for name, row in rows.items()]})
+        panels.append({"title": "vo-run ATE after Sim(3)", "ylabel": "m", "groups": tracked,
+                       "series": [(name, [r["ate_sim3_m"] for r in row.get("vo_run", [])]) for name, row in rows.items()]})
+    return plot_bars(path, panels, "The four configurations at one budget (paper Table 1, small)")
 

@@ -92,3 +92,17 @@ def test_a_small_run_writes_the_page_and_resumes(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr[-2000:]
     assert {p.name: p.stat().st_mtime_ns for p in work.iterdir() if p.name in stamp} == stamp
     assert (work / "01__gt__ba.json").is_file()
+
+
+def test_findings_summarise_each_depth_and_marginalisation() -> None:
+    tool = _tool()
+
+    def row(ate: float, snippet: float) -> dict:
+        return {"ate_sim3_m": ate, "snippet_ate_m": snippet}
+
+    results = {"01/model/off": row(0.4, 0.02), "01/model/ba": row(0.2, 0.01), "01/model/marg": row(0.1, 0.01),
+               "02/model/off": row(1.0, 0.02), "02/model/ba": row(2.0, 0.01), "02/model/marg": row(2.0, 0.01)}
+    text = "\n".join(tool.findings(results, ["off", "ba", "marg"]))
+    assert "`--depth model`, BA against the front end alone: ATE geometric mean x1.00 (01 x0.50, 02 x2.00)" in text
+    assert "snippet ATE geometric mean x0.50" in text
+    assert "Marginalisation (`marg` against `ba`), `--depth model`: ATE geometric mean x0.71 (01 x0.50, 02 x1.00)" in text

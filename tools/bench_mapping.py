@@ -174,10 +174,10 @@ def targets(results: dict, worlds: list[str], real: bool, variants: list[str]) -
     lines = ["## Targets", ""]
     ratios = [(w, _get(results, w, "model", "ba"), _get(results, w, "gt", "off")) for w in worlds]
     have = [(w, m / g) for w, m, g in ratios if m is not None and g]
-    ok = None if len(have) < len(worlds) else all(r <= 3.0 for _, r in have)
-    lines.append(f"- vo-synth worlds {worlds[0]}-{worlds[-1]}, `--depth model` with BA within 3x of `--depth gt` "
-                 f"without: {_verdict(ok)} (ratio per world: "
-                 + ", ".join(f"{w} {r:.1f}x" for w, r in have) + ").")
+    ok = None if not worlds or len(have) < len(worlds) else all(r <= 3.0 for _, r in have)
+    span = f"{worlds[0]}-{worlds[-1]}" if worlds else "(none run)"
+    lines.append(f"- vo-synth worlds {span}, `--depth model` with BA within 3x of `--depth gt` "
+                 f"without: {_verdict(ok)} (ratio per world: " + ", ".join(f"{w} {r:.1f}x" for w, r in have) + ").")
     if real:
         m = _get(results, "real", "model", "ba")
         lines.append(f"- Real clip {REAL_SEQ}, camera {REAL_CAMERA}, `--depth model` with BA under 0.1 m: "
@@ -195,6 +195,42 @@ def targets(results: dict, worlds: list[str], real: bool, variants: list[str]) -
                  + ", ".join(f"{k.split('/')[0]} {f:.1f}" for k, f in fps) + "; see the load column).")
     lines.append("- Long drive (`tools/bench_long.py`) t_err under 2 % with `--depth model`: not measured by this "
                  "tool; see docs/LONG_DRIVE.md (front end alone).")
+    lines.append("")
+    return lines + findings(results, variants)
+
+
+def _ratios(results: dict, depth: str, a: str, b: str, key: str = "ate_sim3_m") -> dict[str, float]:
+    """Per dataset, ``a``'s figure over ``b``'s for ``depth``."""
+    out = {}
+    for k, row in results.items():
+        data, d, v = k.split("/")
+        other = results.get(f"{data}/{d}/{b}")
+        if d == depth and v == a and other and other.get(key):
+            out[data] = row[key] / other[key]
+    return out
+
+
+def _summary(ratios: dict[str, float]) -> str:
+    if not ratios:
+        return "not measured"
+    geo = float(np.exp(np.mean(np.log(list(ratios.values())))))
+    return f"geometric mean x{geo:.2f} (" + ", ".join(f"{d} x{r:.2f}" for d, r in sorted(ratios.items())) + ")"
+
+
+def findings(results: dict, variants: list[str]) -> list[str]:
+    """What the runs say beyond the targets: what the adjustment does to ATE and snippet ATE per
+    depth source, how far the images carry a poor prior, and what marginalisation buys."""
+    lines = ["## What the runs show", ""]
+    for depth in ("model", "gt", "stereo", "noisy-gt", "plane"):
+        ate, snip = _ratios(results, depth, "ba", "off"), _ratios(results, depth, "ba", "off", "snippet_ate_m")
+        if ate:
+            lines.append(f"- `--depth {depth}`, BA against the front end alone: ATE {_summary(ate)}; snippet ATE "
+                         f"{_summary(snip)}.")
+    if "marg" in variants:
+        for depth in ("model", "gt", "stereo", "noisy-gt", "plane"):
+            ate = _ratios(results, depth, "marg", "ba")
+            if ate:
+                lines.append(f"- Marginalisation (`marg` against `ba`), `--depth {depth}`: ATE {_summary(ate)}.")
     lines.append("")
     return lines
 
@@ -233,7 +269,7 @@ def _parser() -> argparse.ArgumentParser:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--worlds", nargs="+", default=[f"{i:02d}" for i in range(1, 10)],
+    ap.add_argument("--worlds", nargs="*", default=[f"{i:02d}" for i in range(1, 10)],
                     help="held-out vo-synth worlds for gt and model (rendered into --cache on first use; default 01-09)")
     ap.add_argument("--noise-worlds", nargs="*", default=["01", "02", "03"],
                     help="worlds for the noisy-gt poor prior (default 01 02 03; none: skip it)")

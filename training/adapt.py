@@ -107,6 +107,7 @@ class AdaptResult:
     loss_before: float
     loss_after: float
     parity: list[str] = field(default_factory=list)
+    stopped_by: str | None = None  # SIGINT or SIGTERM ended this invocation early (with a checkpoint)
 
 
 def _file_digest(path: Path) -> str:
@@ -362,10 +363,12 @@ def run_adapt(request: AdaptRequest) -> AdaptResult:
     real = np.stack([load_prepared_frame(p, size_hw) for p in dataset.clips[0].frame_paths[:PARITY_FRAMES]])
     checks = export_depth_onnx(trained, request.out, real_images=real)
     state["invocations"].append({"start_step": start_step, "end_step": summary.steps, "target_steps": cfg.schedule.steps,
-                                 "time_limited": summary.time_limited, "loss_after": after,
+                                 "time_limited": summary.time_limited, "stopped_by": summary.stopped_by,
+                                 "loss_after": after,
                                  "out": str(request.out), "checkpoint": str(final)})
     atomic_write_text(state_path, json.dumps(state, indent=2))
     return AdaptResult(out=request.out, work=work, frames=num_frames, triplets=len(dataset), start_step=start_step,
                        steps=summary.steps, target_steps=cfg.schedule.steps, time_limited=summary.time_limited,
+                       stopped_by=summary.stopped_by,
                        loss_before=float(state["loss_before"]), loss_after=after,
                        parity=[c.describe() for c in checks])

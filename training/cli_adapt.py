@@ -97,8 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     resumed = f", resumed from step {result.start_step}" if result.start_step else ""
     print(f"{result.frames} moving frames, {result.triplets} triplets; trained to step {result.steps} of "
           f"{result.target_steps}{resumed}")
-    if result.time_limited:
-        print(f"stopped by --minutes; run the same command again to continue to step {result.target_steps}")
+    if result.time_limited or result.stopped_by:
+        why = result.stopped_by or "--minutes"
+        print(f"stopped by {why}; run the same command again to continue to step {result.target_steps}")
     print(f"photometric loss on {min(result.triplets, 64)} of the triplets: {result.loss_before:.4f} before, "
           f"{result.loss_after:.4f} after")
     print(f"wrote {result.out} (parity checked):")

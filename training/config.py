@@ -35,6 +35,7 @@ class DataConfig:
     eigen_test_split: str = ""  # kitti_raw: the Eigen test list whose drives are excluded (required for kitti_raw)
     cityscapes_split: str = "train"  # cityscapes: leftImg8bit_sequence/<split>
     synth_frames: int = 200  # synthetic: frames rendered per world
+    synth_look: str = "classic"  # synthetic: classic (one look) | varied (textures, light, sky, camera drawn per world; vo-synth --look)
     height: int = 128  # training image height (paper: 128)
     width: int = 416  # training image width (paper: 416)
     min_flow_px: float = 1.0  # static-frame removal: drop frames with mean Farneback flow under this (pixels)

@@ -102,7 +102,7 @@ def clips_from_config(data) -> list[Clip]:
     check_data_config(data)
     if data.source == "synthetic":
         return synthetic_clips(synthetic_root(data), data.sequences, frames=data.synth_frames, width=data.width,
-                               height=data.height, cameras=data.cameras)
+                               height=data.height, cameras=data.cameras, look=data.synth_look)
     if data.source == "kitti_raw":
         return kitti_raw_clips(data.root, data.eigen_test_split, cameras=data.cameras)
     if data.source == "kitti_odometry":
@@ -114,8 +114,11 @@ def clips_from_config(data) -> list[Clip]:
 
 
 def settings_digest(data) -> str:
-    """Short hash of the settings that change the prepared triplets."""
+    """Short hash of the settings that change the prepared triplets (the classic look is left out,
+    so caches prepared before looks existed keep their names)."""
     settings = {k: getattr(data, k) for k in _PREPARE_KEYS}
+    if data.source == "synthetic" and data.synth_look != "classic":
+        settings["synth_look"] = data.synth_look
     return hashlib.sha256(json.dumps(settings, sort_keys=True, default=list).encode()).hexdigest()[:12]
 
 

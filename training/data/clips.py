@@ -158,9 +158,19 @@ def synthetic_clips(
     width: int,
     height: int,
     cameras: Sequence[int] = (2, 3),
+    look: str = "classic",
 ) -> list[Clip]:
-    """Render (once, cached) and read synthetic training worlds; ids must be in 50..99."""
+    """Render (once, cached) and read synthetic training worlds; ids must be in 50..99.
+
+    A look other than ``classic`` is rendered into ``root/look-<look>`` (the same ids, the same
+    geometry, another appearance), so both looks can be cached side by side.
+    """
     from vo.data.synth import ensure_sequence
+    from vo.data.synth.appearance import LOOKS
+
+    if look not in LOOKS:
+        raise ConfigError(f"data.synth_look={look!r} is not one of {', '.join(LOOKS)}")
+    root = Path(root) if look == "classic" else Path(root) / f"look-{look}"
 
     ids = [_seq_id(s) for s in sequences]
     bad = [s for s in ids if not (s.isdigit() and int(s) in SYNTH_TRAIN_IDS)]
@@ -169,8 +179,8 @@ def synthetic_clips(
             f"synthetic training sequences must have ids 50..99 (00..09 are evaluation and demo worlds), got {bad}"
         )
     for seq in ids:
-        ensure_sequence(Path(root), seq, frames=frames, width=width, height=height, seed=int(seq))
-    return kitti_odometry_clips(root, ids, cameras=cameras, name="synthetic")
+        ensure_sequence(root, seq, frames=frames, width=width, height=height, seed=int(seq), look=look)
+    return kitti_odometry_clips(root, ids, cameras=cameras, name="synthetic" if look == "classic" else f"synthetic-{look}")
 
 
 def _cityscapes_intrinsics(path: Path) -> np.ndarray:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from vo.data.synth.appearance import LOOKS
 from vo.data.synth.writer import LAYOUTS, make_params, write_sequence
 from vo.trajectory_io import read_trajectory
 
@@ -31,6 +32,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="odometry: ROOT/sequences/NN + ROOT/poses/NN.txt; raw: ROOT/DATE/DATE_drive_00NN_sync")
     p.add_argument("--exposure-changes", action="store_true", help="vary the exposure smoothly over time")
     p.add_argument("--moving-object", action="store_true", help="add a car driving ahead in the next lane")
+    p.add_argument("--look", choices=LOOKS, default="classic",
+                   help="classic: the one texture library, sun, sky and ideal camera of every world so far "
+                   "(evaluation worlds); varied: textures, colours, sun, sky, white balance, gamma, vignetting, "
+                   "blur and sensor noise drawn per world from its id and seed (training worlds that teach "
+                   "geometry, not one look); the geometry and depth are the same for both")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
@@ -42,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         frames = 200 if args.poses is None else len(read_trajectory(args.poses))
     params = make_params(
         args.seq, frames=frames, width=args.width, height=args.height, seed=args.seed, layout=args.layout,
-        poses=args.poses, exposure_changes=args.exposure_changes, moving_object=args.moving_object,
+        poses=args.poses, exposure_changes=args.exposure_changes, moving_object=args.moving_object, look=args.look,
     )
     target = write_sequence(args.out, params, progress=not args.no_progress)
     print(f"wrote {params.frames} frames ({params.width}x{params.height}) to {target}")

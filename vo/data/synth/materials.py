@@ -16,6 +16,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vo.data.synth.appearance import (
+    CLASSIC_LIBRARY_SEED,
+    CLASSIC_TEXTURES,
+    Appearance,
+    TextureStyle,
+    style_tile,
+)
+
 #: Material ids stored per triangle. ``GROUND`` is special: road, kerb, pavement and grass are
 #: chosen per point from the distance to the driven path.
 GROUND, BRICK, PLASTER, STONE, PANELS, CONCRETE, METAL, BARK, FOLIAGE, PAINT, GLASS, RUBBER = range(12)
@@ -29,7 +37,7 @@ AMBIENT, SKY_LIGHT, DIFFUSE = 0.32, 0.18, 0.62
 #: Contrast of the texture noise (log-albedo std per unit); chosen so that image gradients at
 #: 416 x 128 are of the order of real KITTI frames' (median |grad I| of a few grey levels per pixel).
 _DETAIL = 2.2
-_LIBRARY_SEED = 20180618  # the texture tiles are the same for every world; worlds differ by layout
+_LIBRARY_SEED = CLASSIC_LIBRARY_SEED  # classic look: the same tiles in every world; worlds differ by layout
 
 
 @dataclass(frozen=True)
@@ -266,13 +274,12 @@ def _pyramid(tile: np.ndarray, texel_m: float) -> Texture:
     return Texture(texel_m=texel_m, atlas=atlas, sizes=sizes, offsets=offsets)
 
 
-@functools.lru_cache(maxsize=1)
-def texture_library() -> dict[int, Texture]:
-    """Every material's texture (built once per process from a fixed seed; a few seconds of CPU).
+def texture_library(style: TextureStyle = CLASSIC_TEXTURES) -> dict[int, Texture]:
+    """Every material's texture (built once per process and style; a few seconds of CPU).
 
     The textures' atlases are views into one shared array, :func:`texture_atlas`'s ``image``.
     """
-    return texture_atlas().textures
+    return texture_atlas(style).textures
 
 
 @dataclass(frozen=True)
@@ -334,10 +341,11 @@ class TextureAtlas:
         return out
 
 
-@functools.lru_cache(maxsize=1)
-def texture_atlas() -> TextureAtlas:
-    """The texture library packed into one atlas (shelf packing, largest first; built once per process)."""
-    separate = _build_library()
+@functools.lru_cache(maxsize=2)
+def texture_atlas(style: TextureStyle = CLASSIC_TEXTURES) -> TextureAtlas:
+    """The texture library of a style packed into one atlas (shelf packing, largest first; built
+    once per process and style, the last two kept)."""
+    separate = _build_library(style)
     ids = sorted(separate, key=lambda m: (-separate[m].atlas.shape[0], m))
     width = max(t.atlas.shape[1] for t in separate.values())
     places: dict[int, tuple[int, int]] = {}
@@ -368,57 +376,69 @@ def texture_atlas() -> TextureAtlas:
     return TextureAtlas(image, textures, log2_texel, tile_m, top, y0, size, x0)
 
 
-def _build_library() -> dict[int, Texture]:
-    rng = np.random.default_rng(_LIBRARY_SEED)
+def _build_library(style: TextureStyle) -> dict[int, Texture]:
+    """The tiles of every material; a non-classic style changes the noise seed, the texel scale
+    (whole patterns grow or shrink, so tiles stay seamless), the contrast and the colours."""
+    rng = np.random.default_rng(style.seed)
     big, small = 1024, 512
     facade_texel = 12.0 / big  # 12 m tiles: whole numbers of windows, bricks and floors
-    return {
-        BRICK: _pyramid(_brick(rng, big, facade_texel), facade_texel),
-        PLASTER: _pyramid(_plaster(rng, big, facade_texel), facade_texel),
-        STONE: _pyramid(_stone(rng, big, facade_texel), facade_texel),
-        PANELS: _pyramid(_panels(rng, big, facade_texel), facade_texel),
-        CONCRETE: _pyramid(_slabs(rng, small, 8.0 / small, 2.0, (0.6, 0.6, 0.58)), 8.0 / small),
-        METAL: _pyramid(_plain(rng, small, (0.5, 0.52, 0.55), 0.15, 1.6), 2.0 / small),
-        BARK: _pyramid(_bark(rng, small), 2.0 / small),
-        FOLIAGE: _pyramid(_foliage(rng, small), 3.0 / small),
-        PAINT: _pyramid(_plain(rng, small, (0.8, 0.8, 0.8), 0.08, 2.2), 4.0 / small),
-        GLASS: _pyramid(_plain(rng, small, (0.16, 0.19, 0.23), 0.35, 2.6), 4.0 / small),
-        RUBBER: _pyramid(_plain(rng, small // 2, (0.1, 0.1, 0.1), 0.3, 1.2), 1.0 / small),
-        ASPHALT: _pyramid(_plain(rng, big, (0.33, 0.33, 0.34), 0.3, 1.3), 8.0 / big),
-        KERB: _pyramid(_slabs(rng, small, 4.0 / small, 1.0, (0.72, 0.72, 0.7)), 4.0 / small),
-        PAVEMENT: _pyramid(_slabs(rng, small, 6.0 / small, 0.5, (0.62, 0.58, 0.55)), 6.0 / small),
-        GRASS: _pyramid(_plain(rng, small, (0.3, 0.42, 0.18), 0.3, 1.5), 6.0 / small),
-        CLOUDS: _pyramid(_clouds(rng, small), 1.0 / small),
+    tiles = {
+        BRICK: (_brick(rng, big, facade_texel), facade_texel),
+        PLASTER: (_plaster(rng, big, facade_texel), facade_texel),
+        STONE: (_stone(rng, big, facade_texel), facade_texel),
+        PANELS: (_panels(rng, big, facade_texel), facade_texel),
+        CONCRETE: (_slabs(rng, small, 8.0 / small, 2.0, (0.6, 0.6, 0.58)), 8.0 / small),
+        METAL: (_plain(rng, small, (0.5, 0.52, 0.55), 0.15, 1.6), 2.0 / small),
+        BARK: (_bark(rng, small), 2.0 / small),
+        FOLIAGE: (_foliage(rng, small), 3.0 / small),
+        PAINT: (_plain(rng, small, (0.8, 0.8, 0.8), 0.08, 2.2), 4.0 / small),
+        GLASS: (_plain(rng, small, (0.16, 0.19, 0.23), 0.35, 2.6), 4.0 / small),
+        RUBBER: (_plain(rng, small // 2, (0.1, 0.1, 0.1), 0.3, 1.2), 1.0 / small),
+        ASPHALT: (_plain(rng, big, (0.33, 0.33, 0.34), 0.3, 1.3), 8.0 / big),
+        KERB: (_slabs(rng, small, 4.0 / small, 1.0, (0.72, 0.72, 0.7)), 4.0 / small),
+        PAVEMENT: (_slabs(rng, small, 6.0 / small, 0.5, (0.62, 0.58, 0.55)), 6.0 / small),
+        GRASS: (_plain(rng, small, (0.3, 0.42, 0.18), 0.3, 1.5), 6.0 / small),
+        CLOUDS: (_clouds(rng, small), 1.0 / small),
     }
+    if style.classic:
+        return {m: _pyramid(tile, texel) for m, (tile, texel) in tiles.items()}
+    return {m: _pyramid(tile if m == CLOUDS else style_tile(tile, style, m), texel * style.scale)
+            for m, (tile, texel) in tiles.items()}
 
 
-def shading(normals: np.ndarray, lit: np.ndarray, n_dot_l: np.ndarray | None = None) -> np.ndarray:
+def shading(normals: np.ndarray, lit: np.ndarray, n_dot_l: np.ndarray | None = None,
+            look: Appearance | None = None) -> np.ndarray:
     """Lambertian irradiance factor (N,) float32 for world normals (N, 3); ``lit`` False where in shadow.
 
     Ambient + a sky term for upward-facing surfaces + the sun's ``max(0, n . l)`` (``n_dot_l``
-    (N,) may be passed when already computed).
+    (N,) may be passed when already computed); ``look`` gives the sun and the coefficients
+    (default: the classic look's).
     """
     normals = np.asarray(normals, np.float32)
+    ambient, sky_light, diffuse = (AMBIENT, SKY_LIGHT, DIFFUSE) if look is None else (look.ambient, look.sky_light, look.diffuse)
     if n_dot_l is None:
-        n_dot_l = normals @ LIGHT_DIR.astype(np.float32)
+        light = LIGHT_DIR if look is None else look.sun_direction
+        n_dot_l = normals @ light.astype(np.float32)
     sun = np.maximum(n_dot_l, np.float32(0.0)) * lit
     up = np.maximum(-normals[:, 1], np.float32(0.0))
-    return (np.float32(AMBIENT) + np.float32(SKY_LIGHT) * up + np.float32(DIFFUSE) * sun).astype(np.float32)
+    return (np.float32(ambient) + np.float32(sky_light) * up + np.float32(diffuse) * sun).astype(np.float32)
 
 
-def sky_colour(directions: np.ndarray) -> np.ndarray:
+def sky_colour(directions: np.ndarray, look: Appearance | None = None) -> np.ndarray:
     """Sky radiance (N, 3) for world ray directions (N, 3): a vertical gradient plus clouds.
 
-    Depends on the direction only (the sky is at infinity), so it is consistent across views.
+    Depends on the direction only (the sky is at infinity), so it is consistent across views;
+    ``look`` gives its colours, cloud cover and cloud texture (default: the classic look's).
     """
+    look = Appearance() if look is None else look
     d = directions / np.sqrt(np.einsum("ij,ij->i", directions, directions))[:, None]
     elevation = np.arcsin(np.clip(-d[:, 1], -1.0, 1.0))
     t = np.clip(elevation / 0.6, 0.0, 1.0)[:, None]
-    horizon = np.array([0.86, 0.88, 0.9], np.float32)
-    zenith = np.array([0.38, 0.56, 0.85], np.float32)
+    horizon = np.array(look.horizon, np.float32)
+    zenith = np.array(look.zenith, np.float32)
     base = horizon + (zenith - horizon) * t
     azimuth = np.arctan2(d[:, 0], d[:, 2])
-    clouds = texture_library()[CLOUDS]
+    clouds = texture_library(look.textures)[CLOUDS]
     c = clouds.sample(azimuth / (2 * np.pi), np.clip(elevation, 0.0, None) * 0.6, np.full(len(d), 2.0))[:, :1]
-    cover = np.clip(c - 0.35, 0.0, 1.0) * 1.6 * np.clip(elevation[:, None] * 8.0, 0.0, 1.0)
+    cover = np.clip(c - look.cloud_threshold, 0.0, 1.0) * 1.6 * np.clip(elevation[:, None] * 8.0, 0.0, 1.0)
     return (base + (0.97 - base) * cover).astype(np.float32)

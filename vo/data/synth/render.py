@@ -13,6 +13,7 @@ import numpy as np
 import open3d as o3d
 
 from vo.data.synth import materials as mat
+from vo.data.synth.appearance import Appearance, apply_camera
 from vo.data.synth.world import (
     EDGE_LINE_M,
     KERB_END_M,
@@ -55,8 +56,10 @@ class Renderer:
     and keeps the scenes of the last view it used.
     """
 
-    def __init__(self, world: World, K: np.ndarray, width: int, height: int, baseline: float = 0.54) -> None:
+    def __init__(self, world: World, K: np.ndarray, width: int, height: int, baseline: float = 0.54,
+                 look: Appearance | None = None) -> None:
         self.world = world
+        self.look = Appearance() if look is None else look
         self.K = np.asarray(K, np.float64)
         self.width, self.height, self.baseline = width, height, baseline
         self.view = -1
@@ -69,9 +72,10 @@ class Renderer:
         ).reshape(-1, 3)
         self.dir_norm = np.tile(np.linalg.norm(self.dirs_cam, axis=1), 2).astype(np.float32)
         self.focal = float(np.sqrt(self.K[0, 0] * self.K[1, 1]))
-        self.atlas = mat.texture_atlas()
+        self.atlas = mat.texture_atlas(self.look.textures)
         self.textures = self.atlas.textures
-        self._light = mat.LIGHT_DIR.astype(np.float32)
+        self._classic_light = look is None or self.look == Appearance()
+        self._light = (mat.LIGHT_DIR if look is None else self.look.sun_direction).astype(np.float32)
 
     def _use_view(self, view: int) -> None:
         """Build the ray-casting scenes of one view of the static geometry (unless it is the current one)."""
@@ -80,21 +84,24 @@ class Renderer:
         mesh = self.world.static_view(view)
         self.static_mesh = mesh
         self.static_scene = _scene(mesh)
-        # Sun rays rise at ~53 degrees: a ray leaving the ground or an object can only be blocked by
-        # ground that climbs faster than it, so ground triangles under 45 degrees (all but the rare
-        # step where a path passes over itself) are left out of the shadow scene: same answers, cheaper.
-        casters = (mesh.material != mat.GROUND) | (np.abs(mesh.normals[:, 1]) < np.cos(np.radians(45.0)))
+        # Sun rays rise at 25-75 degrees (classic: ~53): a ray leaving the ground or an object can only
+        # be blocked by ground that climbs faster than it, so ground triangles flatter than the sun
+        # (and than 45 degrees: all but the rare step where a path passes over itself) are left out
+        # of the shadow scene: same answers, cheaper.
+        steepest = min(45.0, self.look.sun_elevation_deg - 1.0)
+        casters = (mesh.material != mat.GROUND) | (np.abs(mesh.normals[:, 1]) < np.cos(np.radians(steepest)))
         self.shadow_scene = _scene(mesh, casters) if casters.any() else None
         self._static_table = _pack(mesh)
         self.view = view
 
     def render(self, T_world_cam: np.ndarray, *, frame: int | None = None, T_world_mover: np.ndarray | None = None,
-               gain: float = 1.0) -> RenderedFrame:
+               gain: float = 1.0, noise_rng: np.random.Generator | None = None) -> RenderedFrame:
         """Render the left (camera 2) and right (camera 3) views of a left-camera pose.
 
         ``frame`` (the pose's index in the trajectory the world was laid along) picks the view of
         the static geometry; without it, the view of the nearest camera of that trajectory is used.
         ``T_world_mover`` places the world's moving object (if any); ``gain`` scales the exposure.
+        ``noise_rng`` draws the look's sensor noise (none without it).
         """
         self._use_view(self.world.view_index(frame, T_world_cam))
         R, c = T_world_cam[:3, :3], T_world_cam[:3, 3]
@@ -140,15 +147,17 @@ class Renderer:
             normals[sel] = n_local @ T_world_mover[:3, :3].T.astype(np.float32)
         n_dot_l = normals @ self._light
         lit = self._lit(points, normals, np.where(valid, n_dot_l, np.float32(0.0)))
-        irradiance = mat.shading(normals, lit, n_dot_l) * np.float32(255.0 * gain)
+        irradiance = mat.shading(normals, lit, n_dot_l, None if self._classic_light else self.look) * np.float32(255.0 * gain)
         colour = albedo
         colour *= irradiance[:, None]
         sky_dirs = np.flatnonzero(~valid[:n] | ~valid[n:])
         if len(sky_dirs):
-            sky = mat.sky_colour(dirs[sky_dirs]) * np.float32(255.0 * gain)
+            sky = mat.sky_colour(dirs[sky_dirs], self.look) * np.float32(255.0 * gain)
             for half in (sky_dirs, sky_dirs + n):
                 keep = ~valid[half]
                 colour[half[keep]] = sky[keep]
+        if not self.look.camera_is_ideal:
+            colour = apply_camera(colour.reshape(2, self.height, self.width, 3), self.look, noise_rng).reshape(-1, 3)
         colour += np.float32(0.5)
         np.clip(colour, 0, 255, out=colour)
         image = colour.astype(np.uint8).reshape(2, self.height, self.width, 3)

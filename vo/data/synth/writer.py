@@ -49,6 +49,8 @@ from scipy.ndimage import gaussian_filter1d
 from tqdm import tqdm
 
 from vo.data.images import write_depth_png, write_png
+from vo.data.synth import materials as mat
+from vo.data.synth.appearance import LOOKS, Appearance, sample_appearance
 from vo.data.synth.render import RenderedFrame, Renderer
 from vo.data.synth.world import CAMERA_HEIGHT_M, World, build_world, default_trajectory, rebase
 from vo.errors import DataError, TrajectoryFileError
@@ -89,11 +91,18 @@ class SynthParams:
     poses_sha256: str | None = None
     exposure_changes: bool = False
     moving_object: bool = False
+    look: str = "classic"
     version: int = SYNTH_VERSION
 
     def to_json(self) -> dict:
-        """The parameters plus the fixed rig geometry (camera height above the road, stereo baseline)."""
-        return {**dataclasses.asdict(self), "camera_height_m": CAMERA_HEIGHT_M, "baseline_m": BASELINE_M}
+        """The parameters plus the fixed rig geometry (camera height above the road, stereo baseline)
+        and, for a varied look, the look drawn (the classic look is left out: older copies stay valid)."""
+        params = dataclasses.asdict(self)
+        if self.look == "classic":
+            del params["look"]
+        else:
+            params["appearance"] = json.loads(json.dumps(sequence_look(self).to_json()))
+        return {**params, "camera_height_m": CAMERA_HEIGHT_M, "baseline_m": BASELINE_M}
 
 
 def normalize_seq(seq: str | int) -> str:
@@ -114,6 +123,16 @@ def default_cache_dir() -> Path:
 
 def _seed_sequence(seq: str, seed: int) -> np.random.SeedSequence:
     return np.random.SeedSequence([int(seed) & 0xFFFFFFFF, *seq.encode()])
+
+
+def sequence_look(params: SynthParams) -> Appearance:
+    """The sequence's appearance: the classic look, or one drawn from its id and seed (``varied``)."""
+    if params.look not in LOOKS:
+        raise DataError(f"unknown look {params.look!r}: use one of {', '.join(LOOKS)}")
+    if params.look == "classic":
+        return Appearance()
+    rng = np.random.default_rng(_seed_sequence(params.seq, params.seed).spawn(5)[3])
+    return sample_appearance(rng, materials=mat.CLOUDS + 1)
 
 
 def sequence_trajectory(params: SynthParams) -> np.ndarray:
@@ -257,8 +276,10 @@ def _world(params: SynthParams, T_layout: np.ndarray) -> World:
 def _render_into(folder: Path, params: SynthParams, T_world_cam: np.ndarray, T_layout: np.ndarray, K: np.ndarray,
                  progress: bool) -> None:
     world = _world(params, T_layout)
-    renderer = Renderer(world, K, params.width, params.height, BASELINE_M)
+    look = sequence_look(params)
+    renderer = Renderer(world, K, params.width, params.height, BASELINE_M, look=None if params.look == "classic" else look)
     gains = exposure_gains(params)
+    noise_seed = _seed_sequence(params.seq, params.seed).spawn(5)[4]
     if params.layout == "odometry":
         dirs = {k: folder / k for k in ("image_2", "image_3", "depth_2")}
         names = [f"{i:06d}.png" for i in range(params.frames)]
@@ -274,7 +295,8 @@ def _render_into(folder: Path, params: SynthParams, T_world_cam: np.ndarray, T_l
         pending: deque[Future] = deque()
         for i in tqdm(range(params.frames), desc=f"vo-synth {params.seq}", unit="frame", disable=not progress):
             mover = None if world.T_world_mover is None else world.T_world_mover[i]
-            frame = renderer.render(T_world_cam[i], frame=i, T_world_mover=mover, gain=float(gains[i]))
+            noise = None if look.noise == 0.0 else np.random.default_rng([*noise_seed.generate_state(2), i])
+            frame = renderer.render(T_world_cam[i], frame=i, T_world_mover=mover, gain=float(gains[i]), noise_rng=noise)
             pending.append(pool.submit(_write_frame, dirs, names[i], frame))
             while len(pending) > 4:
                 pending.popleft().result()
@@ -316,16 +338,18 @@ def ensure_sequence(
     poses: str | os.PathLike | None = None,
     exposure_changes: bool = False,
     moving_object: bool = False,
+    look: str = "classic",
     progress: bool = True,
 ) -> Path:
     """Render the synthetic sequence into ``root`` unless a complete copy with these arguments exists.
 
     Returns ``root`` (a KITTI odometry root, or the raw root holding ``2000_01_01/``). With
-    ``poses`` (a KITTI or TUM file), the camera follows its first ``frames`` poses.
+    ``poses`` (a KITTI or TUM file), the camera follows its first ``frames`` poses; ``look`` is
+    ``classic`` or ``varied`` (:mod:`vo.data.synth.appearance`).
     """
     root = Path(root)
     params = make_params(seq, frames=frames, width=width, height=height, seed=seed, layout=layout, poses=poses,
-                         exposure_changes=exposure_changes, moving_object=moving_object)
+                         exposure_changes=exposure_changes, moving_object=moving_object, look=look)
     if is_complete(root, params):
         log.debug("synthetic sequence %s already in %s", params.seq, root)
         return root
@@ -344,13 +368,14 @@ def make_params(
     poses: str | os.PathLike | None = None,
     exposure_changes: bool = False,
     moving_object: bool = False,
+    look: str = "classic",
 ) -> SynthParams:
     """The :class:`SynthParams` of these arguments (a poses file is recorded by path and content hash)."""
     return SynthParams(
         seq=normalize_seq(seq), frames=int(frames), width=int(width), height=int(height), seed=int(seed),
         layout=layout, poses_file=None if poses is None else str(Path(poses).resolve()),
         poses_sha256=None if poses is None else _poses_digest(Path(poses)),
-        exposure_changes=bool(exposure_changes), moving_object=bool(moving_object),
+        exposure_changes=bool(exposure_changes), moving_object=bool(moving_object), look=str(look),
     )
 
 

@@ -6,7 +6,7 @@
 #
 #   vo-train --config training/configs/default_model_real.yaml --out runs/default_model_real
 #   vo-train --config training/configs/default_model_real_finetune.yaml --out runs/default_model_real_finetune
-#   vo-export runs/default_model_real_finetune/checkpoints/step_00007000.pt --out vo/models/depth.onnx
+#   vo-export runs/default_model_real_finetune/checkpoints/step_00003000.pt --out vo/models/depth.onnx
 #
 # Kept out of training, because they are the real evaluation: KITTI odometry 06
 # (../shared/data/kitti, SGBM stereo reference) and ../shared/data/kitti_object (LiDAR). The other
@@ -36,6 +36,7 @@ data:
               "65", "66", "67", "68", "69", "70", "71", "72", "73", "74", "75", "76", "77", "78", "79", "80"]
   cameras: [2, 3]
   synth_frames: 200
+  synth_look: varied              # textures, colours, sun, sky, camera noise/blur/vignetting drawn per world (vo-synth --look varied): geometry, not one renderer's look
   height: 64
   width: 208
   flip: true

@@ -11,6 +11,7 @@ data:
               "65", "66", "67", "68", "69", "70", "71", "72", "73", "74", "75", "76", "77", "78", "79", "80"]
   cameras: [2, 3]
   synth_frames: 200
+  synth_look: varied
   height: 64
   width: 208
   flip: true
@@ -48,7 +49,7 @@ optim:
   betas: [0.9, 0.999]
 schedule:
   batch_size: 4
-  steps: 7000
+  steps: 3000                     # most of the hybrid gain comes in the first 3000 steps; at ~0.5 s/step on 2 cores this fits a session
   checkpoint_every: 500
   keep_checkpoints: 30
   validate_every: 1000

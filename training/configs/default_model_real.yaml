@@ -22,8 +22,8 @@
 # - the real drive is what teaches real images (sensor noise, real textures and lighting, which the
 #   shipped model never saw and on which it is no better than a constant depth, docs/evaluation.md),
 #   so it needs far more than its natural 2 % of the triplets;
-# - but it is one residential street: at 30 % each real triplet is seen about 80 times in the 18,000
-#   steps (about 40 per flip direction), against about 4 times for a synthetic one. More would let the
+# - but it is one residential street: at 30 % each real triplet is seen about 54 times in the 12,000
+#   steps (about 27 per flip direction), against about 3 times for a synthetic one. More would let the
 #   2 M-parameter network memorise those 266 depth maps; the augmentation (colour jitter, grey,
 #   flips) makes the repeats less alike.
 # With more real video (the full KITTI raw Eigen training split) the share should follow the data
@@ -71,7 +71,7 @@ optim:
   lr_decay_factor: 0.1
 schedule:
   batch_size: 4
-  steps: 18000
+  steps: 12000                    # about 65 min at 0.32 s/step on 2 cores: one session
   checkpoint_every: 1000
   keep_checkpoints: 30
   validate_every: 2000

@@ -33,7 +33,7 @@ augment:
   grey_probability: 0.25
 model:
   pose: hybrid
-  init_checkpoint: runs/default_model_real/checkpoints/step_00018000.pt   # stage 1's last checkpoint
+  init_checkpoint: runs/default_model_real/checkpoints/step_00012000.pt   # stage 1's last checkpoint
   freeze_pose_net: true
   width: 0.25
   pose_width: 0.5

@@ -38,11 +38,22 @@ def _drop_keys_added_later(expected: dict, stored: dict, defaults: dict, prefix:
             _drop_keys_added_later(value, stored[key], defaults[key], f"{prefix}{key}.")
 
 
-def test_the_model_is_shipped_small_and_documented() -> None:
-    assert DEFAULT_MODEL_PATH.is_file(), f"{DEFAULT_MODEL_PATH} missing"
-    assert DEFAULT_MODEL_PATH.stat().st_size < 25 * 2**20
-    assert not DEFAULT_MODEL_PATH.with_suffix(".onnx.data").exists()  # one self-contained file
-    meta = ort.InferenceSession(str(DEFAULT_MODEL_PATH), providers=["CPUExecutionProvider"]).get_modelmeta()
+#: Each model in vo/models and the two recipe files (stage 1 posecnn, stage 2 hybrid) that made it:
+#: the default (synthetic worlds only) and the real + synthetic one (issue 13: the KITTI raw drive
+#: mixed in, photometric augmentation, varied synthetic looks).
+MODELS = {
+    "depth.onnx": ("default_model.yaml", "default_model_finetune.yaml"),
+    "depth_real.onnx": ("default_model_real.yaml", "default_model_real_finetune.yaml"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_the_model_is_shipped_small_and_documented(name: str) -> None:
+    path = DEFAULT_MODEL_PATH.with_name(name)
+    assert path.is_file(), f"{path} missing"
+    assert sum(p.stat().st_size for p in path.parent.glob("*.onnx")) < 25 * 2**20
+    assert not path.with_suffix(".onnx.data").exists()  # one self-contained file
+    meta = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).get_modelmeta()
     props = meta.custom_metadata_map
     config = json.loads(props["ddvo.train_config"])
     sequences = [int(s) for s in config["data"]["sequences"]]
@@ -50,18 +61,21 @@ def test_the_model_is_shipped_small_and_documented() -> None:
     assert int(config["data"]["val_sequence"]) >= 50
     assert (int(props["ddvo.input_height"]), int(props["ddvo.input_width"])) == (
         config["data"]["height"], config["data"]["width"])
-    assert props["ddvo.git_revision"] and CARD.is_file()
-    # The recipe in the repository is exactly what trained the shipped model: stage 2 (the hybrid
+    assert props["ddvo.git_revision"] and CARD.is_file() and f"`vo/models/{name}`" in CARD.read_text()
+    # The recipe in the repository is exactly what trained the model: stage 2 (the hybrid
     # fine-tuning, whose config the model stores) from stage 1's last checkpoint.
     configs = REPO / "training" / "configs"
-    stage1 = load_train_config(configs / "default_model.yaml", [])
-    stage2 = load_train_config(configs / "default_model_finetune.yaml", [])
+    stage1 = load_train_config(configs / MODELS[name][0], [])
+    stage2 = load_train_config(configs / MODELS[name][1], [])
     expected = json.loads(json.dumps(config_to_dict(stage2)))
-    # Sections and keys added to the training config after the model was trained (photometric
-    # augmentation, the data mix, model.ddvo.differentiable) must be at their defaults in the
-    # recipe, and those defaults change nothing.
+    # Sections and keys added to the training config after the model was trained (for the default
+    # model: photometric augmentation, the data mix, model.ddvo.differentiable) must be at their
+    # defaults in the recipe, and those defaults change nothing.
     _drop_keys_added_later(expected, config, json.loads(json.dumps(config_to_dict(TrainConfig()))))
-    assert not stage2.augment.enabled and not stage2.mix.source
+    if name == "depth.onnx":
+        assert not stage2.augment.enabled and not stage2.mix.source
+    else:
+        assert stage2.augment.enabled and stage2.mix.source == "kitti_raw" and stage2.data.synth_look == "varied"
     init = Path(config["model"].pop("init_checkpoint"))
     assert init.name == Path(expected["model"].pop("init_checkpoint")).name == f"step_{stage1.schedule.steps:08d}.pt"
     assert config == expected
@@ -70,6 +84,21 @@ def test_the_model_is_shipped_small_and_documented() -> None:
     assert (stage1.model.width, stage1.model.pose_width) == (stage2.model.width, stage2.model.pose_width)
     assert stage1.data == stage2.data
     assert isinstance(make_depth_source("model"), OnnxDepthSource)
+
+
+@pytest.mark.slow
+def test_the_real_model_beats_a_constant_depth_on_real_lidar() -> None:
+    """vo/models/depth_real.onnx on the kitti_object LiDAR frames (never trained on), Eigen
+    protocol: 0.229 against a constant depth's 0.359 when it was made (the default model: 0.376,
+    worse than the constant). A model that learnt only the synthetic look, or a mis-export, fails."""
+    from training.depth_eval import evaluate_with_baseline, kitti_object_samples
+    from training.depth_predict import load_predictor
+
+    result = evaluate_with_baseline(kitti_object_samples(shared_path("kitti_object")),
+                                    load_predictor(DEFAULT_MODEL_PATH.with_name("depth_real.onnx")), protocol="eigen")
+    print(f"depth_real.onnx on kitti_object: abs rel {result.mean.abs_rel:.3f}, constant {result.constant.abs_rel:.3f}")
+    assert result.count == 3
+    assert result.mean.abs_rel < 0.8 * result.constant.abs_rel and result.mean.abs_rel < 0.26
 
 
 @pytest.mark.slow

@@ -246,6 +246,8 @@ def page(models: dict[str, Path], results: dict[tuple[str, str], dict], cases: l
             lines.append("")
         elif case == "raw":
             lines += ["## vo-run --video on the real KITTI raw drive 0095 (no ground truth)", "",
+                      "This drive is training data of the real + synthetic recipe (self-supervised, no labels), so for a "
+                      "model trained on it this is not a held-out figure.", "",
                       "| model | DVO failures | end position x, y, z (first camera frame, units) | path (units) | frames/s |",
                       "|---|---|---|---|---|"]
             for n, d in got.items():

@@ -6,7 +6,7 @@
 #
 #   vo-train --config training/configs/default_model_real.yaml --out runs/default_model_real
 #   vo-train --config training/configs/default_model_real_finetune.yaml --out runs/default_model_real_finetune
-#   vo-export runs/default_model_real_finetune/checkpoints/step_00003000.pt --out vo/models/depth.onnx
+#   vo-export runs/default_model_real_finetune/checkpoints/step_00001000.pt --out vo/models/depth_real.onnx
 #
 # Kept out of training, because they are the real evaluation: KITTI odometry 06
 # (../shared/data/kitti, SGBM stereo reference) and ../shared/data/kitti_object (LiDAR). The other

@@ -3,6 +3,7 @@
 # the same augmentation; see stage 1's comments for the data, the weighting and what is kept out.
 #
 #   vo-train --config training/configs/default_model_real_finetune.yaml --out runs/default_model_real_finetune
+#   vo-export runs/default_model_real_finetune/checkpoints/step_00001000.pt --out vo/models/depth_real.onnx
 data:
   source: synthetic
   root: ""
@@ -49,7 +50,7 @@ optim:
   betas: [0.9, 0.999]
 schedule:
   batch_size: 4
-  steps: 3000                     # most of the hybrid gain comes in the first 3000 steps; at ~0.5 s/step on 2 cores this fits a session
+  steps: 1000                     # what vo/models/depth_real.onnx got (9 min at ~0.55 s/step on 2 cores); the synthetic-only recipe gained most in its first 3000
   checkpoint_every: 500
   keep_checkpoints: 30
   validate_every: 1000

@@ -41,7 +41,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from repro.evaluate import Sequence, depth_metrics  # noqa: E402
+from repro.evaluate import Sequence, depth_metrics, metrics_summary  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -90,29 +90,12 @@ def _world_root(look: str, frames: int) -> Path:
     return base if look == "classic" else base / f"look-{look}"
 
 
-def _grey_metrics(model: Path, seq: Sequence, every: int) -> dict:
-    import cv2
-
-    from training.depth_eval import evaluate_with_baseline, odometry_samples
-    from training.depth_predict import load_predictor
-    from vo.data.images import to_rgb
-
-    colour = load_predictor(model, "cpu")
-    samples = odometry_samples(seq.root, seq.seq, camera=seq.camera, reference=seq.reference, every=every)
-    result = evaluate_with_baseline(samples, lambda im: colour(to_rgb(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY))),
-                                    protocol="eigen")
-    return {"sequence": seq.name, "protocol": "eigen", "reference": seq.reference, "every": every, "grey": True,
-            "images": result.count, "alignment": "per-image median scaling",
-            "model": result.mean.to_dict(), "constant": result.constant.to_dict()}
-
-
 def _object_metrics(model: Path, folder: Path) -> dict:
     from training.depth_eval import evaluate_with_baseline, kitti_object_samples
     from training.depth_predict import load_predictor
 
     result = evaluate_with_baseline(kitti_object_samples(folder), load_predictor(model, "cpu"), protocol="eigen")
-    return {"sequence": "kitti_object (LiDAR)", "protocol": "eigen", "reference": "lidar", "images": result.count,
-            "alignment": "per-image median scaling", "model": result.mean.to_dict(), "constant": result.constant.to_dict()}
+    return metrics_summary(result, "kitti_object (LiDAR)", "eigen", "lidar")
 
 
 def _run(argv: list[str], out: Path) -> tuple[float, dict, np.ndarray]:
@@ -144,7 +127,7 @@ def measure(case: str, model: Path, args: argparse.Namespace, scratch: Path) -> 
         for world in worlds:
             ensure_sequence(root, world, frames=args.world_frames, look=look, progress=False)
             seq = Sequence(f"vo-synth {world}{' (varied look)' if look == 'varied' else ''}", root, world, 2, "gt")
-            rows.append(_grey_metrics(model, seq, WORLD_EVERY) if case == "grey" else depth_metrics(model, seq, WORLD_EVERY))
+            rows.append(depth_metrics(model, seq, WORLD_EVERY, grey=case == "grey"))
         return {"rows": rows}
     if case == "run06":
         rows = []

@@ -59,18 +59,35 @@ def evaluation_sequences(cache: Path, kitti_root: Path | None, worlds: tuple[str
     return out
 
 
-def depth_metrics(model: Path, seq: Sequence, every: int = DEPTH_EVERY) -> dict:
+def depth_metrics(model: Path, seq: Sequence, every: int = DEPTH_EVERY, *, grey: bool = False) -> dict:
     """Single-image depth of ``model`` (checkpoint or ONNX) on ``seq``, per-image median scaling,
-    with a constant depth's figures under the same protocol (``vo-eval-depth``'s evaluation)."""
+    with a constant depth's figures under the same protocol (``vo-eval-depth``'s evaluation).
+    ``grey`` feeds the model each image converted to grey (three equal channels, as ``vo-run``
+    feeds KITTI's grey cameras)."""
     from training.depth_eval import evaluate_with_baseline, odometry_samples
     from training.depth_predict import load_predictor
 
     samples = odometry_samples(seq.root, seq.seq, camera=seq.camera, reference=seq.reference, every=every)
     protocol = "dense" if seq.reference == "stereo" else "eigen"
-    result = evaluate_with_baseline(samples, load_predictor(model, "cpu"), protocol=protocol)
-    return {"sequence": seq.name, "protocol": protocol, "reference": seq.reference, "every": every,
-            "images": result.count, "alignment": "per-image median scaling",
-            "model": result.mean.to_dict(), "constant": result.constant.to_dict()}
+    predict = load_predictor(model, "cpu")
+    if grey:
+        import cv2
+
+        from vo.data.images import to_rgb
+
+        colour = predict
+
+        def predict(image):  # noqa: ANN001, ANN202 - the predictor's own signature
+            return colour(to_rgb(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)))
+
+    result = evaluate_with_baseline(samples, predict, protocol=protocol)
+    return metrics_summary(result, seq.name, protocol, seq.reference, every=every, **({"grey": True} if grey else {}))
+
+
+def metrics_summary(result, name: str, protocol: str, reference: str, **extra) -> dict:  # noqa: ANN001
+    """The JSON form of an ``evaluate_with_baseline`` result: the model's and the constant's metrics."""
+    return {"sequence": name, "protocol": protocol, "reference": reference, **extra, "images": result.count,
+            "alignment": "per-image median scaling", "model": result.mean.to_dict(), "constant": result.constant.to_dict()}
 
 
 def export_model(checkpoint: Path, out: Path) -> Path:

@@ -50,7 +50,7 @@ optim:
   betas: [0.9, 0.999]
 schedule:
   batch_size: 4
-  steps: 1000                     # what vo/models/depth_real.onnx got (9 min at ~0.55 s/step on 2 cores); the synthetic-only recipe gained most in its first 3000
+  steps: 1000                     # what vo/models/depth_real.onnx got (9.5 min at 0.57 s/step on 2 cores); the synthetic-only recipe gained most in its first 3000
   checkpoint_every: 500
   keep_checkpoints: 30
   validate_every: 1000

@@ -43,6 +43,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from repro.evaluate import Sequence, depth_metrics, metrics_summary  # noqa: E402
 
+from vo.trajectory_io import atomic_write_text  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
 CASES = ("real06", "object", "worlds", "looks", "grey", "run06", "raw")
@@ -139,7 +141,9 @@ def measure(case: str, model: Path, args: argparse.Namespace, scratch: Path) -> 
             rows.append({"ba": ba, "frames": int(info["num_frames"]), "failed": int(info["num_failed_frames"]),
                          "ate_sim3_m": ev.get("ate_rmse_m[sim3]"),
                          "snippet_ate_m": ev.get("snippet_ate_mean_m[5-frame,per-snippet-scale]"),
-                         "path_m": ev.get("gt_path_length_m"), "frames_per_s": int(info["num_frames"]) / wall})
+                         "path_m": ev.get("gt_path_length_m"), "frames_per_s": int(info["num_frames"]) / wall,
+                         "loop_fps": float(info["fps"]),
+                         "depth_ms": 1000.0 * float(info["timings_s"].get("depth", 0.0)) / max(int(info["num_frames"]), 1)})
         return {"rows": rows}
     if case == "raw":
         drive = shared / "kitti_raw" / RAW_DRIVE
@@ -156,6 +160,26 @@ def measure(case: str, model: Path, args: argparse.Namespace, scratch: Path) -> 
                 "path_units": float(steps.sum()), "forward": bool(z > 3.0 * max(abs(x), abs(y))),
                 "frames_per_s": int(info["num_frames"]) / wall}
     raise ValueError(case)
+
+
+def measure_cached(name: str, model: Path, case: str, args: argparse.Namespace, work: Path, *, redo: bool = False,
+                   extra: dict | None = None, scratch: Path | None = None) -> dict:
+    """One case of one model as its ``work/NAME__CASE.json`` document: read when it was measured on the same
+    model file (and not ``redo``), else measured and written (``extra`` is kept beside the result; vo-run's
+    outputs go to ``scratch``, default ``work/scratch``, and are removed)."""
+    file = work / f"{name}__{case}.json"
+    if file.is_file() and not redo:
+        doc = json.loads(file.read_text())
+        if doc.get("model_path") == str(model):
+            return doc
+    print(f"{name}: {case} ...", flush=True)
+    start = time.perf_counter()
+    result = measure(case, model, args, scratch or work / "scratch")
+    doc = {"model": name, "model_path": str(model), "case": case, "seconds": time.perf_counter() - start,
+           "result": result, **({"extra": extra} if extra else {})}
+    work.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(file, json.dumps(doc, indent=2))
+    return doc
 
 
 def _raw_intrinsics(calib_file: Path) -> str:
@@ -250,23 +274,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     models = _models(args.model)
     args.work.mkdir(parents=True, exist_ok=True)
-    scratch = args.work / "scratch"
     results: dict[tuple[str, str], dict] = {}
     for name, path in models.items():
         for case in args.cases:
-            file = args.work / f"{name}__{case}.json"
-            if file.is_file() and not args.redo:
-                doc = json.loads(file.read_text())
-                if doc.get("model_path") == str(path):
-                    results[(name, case)] = doc["result"]
-                    continue
-            print(f"{name}: {case} ...", flush=True)
-            start = time.perf_counter()
-            result = measure(case, path, args, scratch)
-            doc = {"model": name, "model_path": str(path), "case": case, "seconds": time.perf_counter() - start,
-                   "result": result}
-            file.write_text(json.dumps(doc, indent=2))
-            results[(name, case)] = result
+            results[(name, case)] = measure_cached(name, path, case, args, args.work, redo=args.redo)["result"]
     out = args.out or args.work / "DEPTH_TARGETS.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(page(models, results, args.cases))

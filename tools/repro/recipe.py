@@ -79,6 +79,8 @@ class Budget:
                 raise FileNotFoundError("the budget mixes in the real KITTI raw drive but no kitti_raw root was given")
             out += ["mix.source=kitti_raw", f"mix.root={real_root}", "mix.cameras=[2]", f"mix.share={self.real_share}",
                     f"mix.eigen_test_split={SHARED / 'splits' / 'eigen_test_files.txt'}"]
+        else:
+            out.append("mix.source=")  # a config's own mix (the real recipe's drive) is not part of this budget
         return out
 
     def describe(self) -> str:

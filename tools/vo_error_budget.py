@@ -19,8 +19,12 @@ scale), each one's ratio to ``gt``, and how much ``s`` varies over the frames (t
 relative standard deviation, and that of its change from one frame to the next); ``--json``
 keeps them.
 
-    .venv/bin/python tools/vo_error_budget.py [--seq 01 03 05] [--model vo/models/depth.onnx]
-        [--frames 200] [--threads 2] [--cache DIR] [--json FILE]
+``--real 06`` adds a real KITTI odometry sequence (``--kitti``, camera 0) with SGBM stereo depth
+(``vo.depth.stereo``, as ``vo-run --depth stereo`` computes it) in the place of ``g``: ``gt`` is then ``--depth stereo``,
+and the variants split the real clip's error the same way (a reference with stereo's own errors).
+
+    .venv/bin/python tools/vo_error_budget.py [--seq 01 03 05] [--real 06] [--model vo/models/depth.onnx]
+        [--frames 200] [--threads 2] [--cache DIR] [--kitti ../shared/data/kitti] [--json FILE]
 """
 
 from __future__ import annotations
@@ -66,40 +70,49 @@ VARIANTS: dict[str, Combine] = {
 
 
 class OracleDepthSource:
-    """A depth source that mixes the model's prediction with the frame's rendered depth."""
+    """A depth source that mixes the model's prediction with the frame's reference depth: the rendered
+    depth (``frame.depth``), or that of a ``reference`` depth source (stereo on a real sequence)."""
 
-    needs_gt_depth = True
-    needs_stereo = False
-
-    def __init__(self, model: OnnxDepthSource, variant: str) -> None:
+    def __init__(self, model: OnnxDepthSource, variant: str, reference: object | None = None) -> None:
         self.model = model
         self.name = variant
         self.combine = VARIANTS[variant]
+        self.reference = reference
+        self.needs_gt_depth = reference is None
+        self.needs_stereo = reference is not None
         self.scales: list[float] = []  # s of every frame so far
 
     def predict(self, frame: Frame) -> DepthMap:
         p = self.model.predict(frame).depth
-        g = np.asarray(frame.depth, np.float32)
+        g = np.asarray(frame.depth if self.reference is None else self.reference.predict(frame).depth, np.float32)
+        g = np.where(np.isfinite(g), g, 0.0)
         s = frame_scale(p, g)
         self.scales.append(s)
         return DepthMap.from_depth(self.combine(p, g, s), metric=False)
 
 
-def run_world(root: Path, seq: str, model: OnnxDepthSource, frames: int) -> dict[str, dict[str, float]]:
-    """ATE (Sim(3)) and snippet ATE of every variant on one world."""
+def run_world(root: Path, seq: str, model: OnnxDepthSource, frames: int, *, real: bool = False) -> dict[str, dict[str, float]]:
+    """ATE (Sim(3)) and snippet ATE of every variant on one world (rendered on first use), or on a real
+    KITTI sequence (``real``: camera 0, SGBM stereo as the reference)."""
     from vo.config import load_config
     from vo.data.kitti import KittiOdometrySequence
     from vo.data.synth import ensure_sequence
+    from vo.depth.stereo import StereoDepthSource
     from vo.eval import evaluate_trajectory
     from vo.pipeline import run_pipeline
     from vo.run_config import RunConfig
 
     config = load_config(RunConfig, None, [f"max_frames={frames}"])
-    ensure_sequence(root, seq, frames=frames, width=config.width, height=config.height)
+    if not real:
+        ensure_sequence(root, seq, frames=frames, width=config.width, height=config.height)
     out: dict[str, dict[str, float]] = {}
     for variant in VARIANTS:
-        source = KittiOdometrySequence(root, seq, camera=2, with_depth=True)
-        depth = OracleDepthSource(model, variant)
+        if real:
+            source = KittiOdometrySequence(root, seq, camera=0, with_right=True)
+            depth = OracleDepthSource(model, variant, StereoDepthSource(config.depth.stereo))
+        else:
+            source = KittiOdometrySequence(root, seq, camera=2, with_depth=True)
+            depth = OracleDepthSource(model, variant)
         result = run_pipeline(source, depth, config, progress=False)
         metrics = evaluate_trajectory(result.gt, result.est).to_dict()
         out[variant] = {
@@ -123,20 +136,28 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("--seq", nargs="+", default=["01", "03", "05"],
+    ap.add_argument("--seq", nargs="*", default=["01", "03", "05"],
                     help="synthetic worlds (rendered into --cache on first use; default: 01 03 05)")
     ap.add_argument("--model", type=Path, default=DEFAULT_MODEL_PATH, help="ONNX depth model (default: the shipped one)")
     ap.add_argument("--frames", type=int, default=200, help="frames per world (default 200)")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default 2)")
     ap.add_argument("--cache", type=Path, default=None, help="synthetic cache (default: vo.data.synth's)")
+    ap.add_argument("--real", nargs="*", default=[], metavar="NN",
+                    help="real KITTI odometry sequences of --kitti (camera 0, SGBM stereo as the reference; default none)")
+    ap.add_argument("--kitti", type=Path, default=REPO.parent / "shared" / "data" / "kitti",
+                    help="KITTI odometry root of --real (default ../shared/data/kitti)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = ap.parse_args()
     if not args.model.is_file():
         ap.error(f"--model {args.model}: no such file")
+    for seq in args.real:
+        if not (args.kitti / "sequences" / seq / "image_1").is_dir():
+            ap.error(f"--real {seq}: {args.kitti / 'sequences' / seq / 'image_1'} not found (the stereo pair is needed)")
     model = OnnxDepthSource(args.model, threads=args.threads)
     root = args.cache or default_cache_dir()
     print(f"{'seq':>4} {'depth':>16} {'ATE sim3 m':>9} {'/gt':>8} {'snippet m':>10} {'/gt':>8}")
     results = {seq: run_world(root, seq, model, args.frames) for seq in args.seq}
+    results.update({f"real {seq}": run_world(args.kitti, seq, model, args.frames, real=True) for seq in args.real})
     if args.json is not None:
         args.json.write_text(json.dumps({"model": str(args.model), "frames": args.frames, "results": results}, indent=2))
 

@@ -18,7 +18,6 @@ from training.depth_eval import (
     garg_crop_mask,
     kitti_object_samples,
     lidar_depth_map,
-    median_scales,
     object_calib_projection,
     odometry_samples,
     raw_calib_projection,
@@ -187,19 +186,6 @@ def test_constant_baseline_is_the_median_on_the_same_pixels(rng: np.random.Gener
     assert result.count == 2 and result.mean.abs_rel == pytest.approx(model.abs_rel)
     assert result.constant.abs_rel == pytest.approx(constant.abs_rel)
     assert "constant" in result.format_table().splitlines()[2]
-
-
-def test_median_scales_are_the_factors_median_scaling_applies(rng: np.random.Generator) -> None:
-    gt = _gt(rng)
-    units = [1.0, 0.5, 2.0]  # the prediction's unit changes from image to image, its shape does not
-    inv = [np.where(gt > 0, 1.0 / np.where(gt > 0, gt, 1.0), 0.1) / u for u in units]
-    samples = [(np.zeros((4, 4, 3), np.uint8), gt)] * 3 + [(np.zeros((4, 4, 3), np.uint8), np.zeros_like(gt))]
-    it = iter([*inv, inv[0]])
-    scales = median_scales(samples, lambda image: next(it))
-    assert scales[:3] == pytest.approx([1.0 / u for u in units], rel=1e-6) and scales[3] is None
-    # Abs rel forgives the unit change completely; the factors are what show it.
-    it = iter(inv)
-    assert evaluate_with_baseline(samples[:3], lambda image: next(it)).mean.abs_rel < 1e-6
 
 
 @pytest.mark.slow

@@ -47,14 +47,3 @@ def test_refuses_a_model_that_is_not_there(tmp_path: Path) -> None:
         depth_targets.main(["--model", f"x={tmp_path / 'none.onnx'}", "--work", str(tmp_path)])
     with pytest.raises(SystemExit, match="expected NAME=PATH"):
         depth_targets.main(["--model", "model.onnx", "--work", str(tmp_path)])
-
-
-def test_unit_figures_measure_the_change_between_frames_and_the_spread() -> None:
-    steady = depth_targets._unit_figures([2.0] * 5)
-    assert steady == {"step_mean_pct": 0.0, "step_max_pct": 0.0, "clip_std_pct": 0.0, "clip_range": 1.0}
-    jumpy = depth_targets._unit_figures([1.0, 1.1, 1.0, 1.1])  # 10 % up and down every frame
-    assert jumpy["step_mean_pct"] == pytest.approx(10.0) and jumpy["step_max_pct"] == pytest.approx(10.0)
-    assert jumpy["clip_range"] == pytest.approx(1.1)
-    drift = depth_targets._unit_figures([1.0, 1.1, 1.21, 1.331])  # 10 % a frame, one way
-    assert drift["step_mean_pct"] == pytest.approx(10.0) and drift["clip_range"] == pytest.approx(1.331)
-    assert drift["clip_std_pct"] > jumpy["clip_std_pct"]

@@ -26,12 +26,6 @@ Cases (the real data is read in place from ``../shared/data``; evaluation data i
 - ``raw``: ``vo-run --video`` on the real KITTI raw drive (268 frames, no poses): DVO failures and the
   direction of travel (final position in the first camera's frame: +z is forward, -y is up).
   Target: at most 3 failures and a forward trajectory (z above 3 times |y| and |x|).
-- ``scale06`` (a diagnosis, not in the default set): how steady the network's unit is on the real
-  clip 06 (every frame, camera 0, the ``real06`` reference and protocol): each image's median-scaling
-  factor (reference / prediction), its change from frame to frame and its spread over the clip, beside
-  a constant depth's (whose unit follows the scene's median depth); and ``vo-run`` on the clip with
-  ``tracking.keyframe_scale=align`` (BA off) beside ``run06``'s default ``source``. Abs rel after
-  per-image median scaling forgives any unit change; ``keyframe_scale=source`` does not.
 """
 
 from __future__ import annotations
@@ -53,9 +47,7 @@ from vo.trajectory_io import atomic_write_text  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
-CASES = ("real06", "object", "worlds", "looks", "grey", "run06", "raw", "scale06")
-#: Cases measured by default (``scale06`` is a diagnosis, asked for by name).
-DEFAULT_CASES = CASES[:-1]
+CASES = ("real06", "object", "worlds", "looks", "grey", "run06", "raw")
 WORLDS = tuple(f"{i:02d}" for i in range(1, 10))
 LOOK_WORLDS = ("01", "02", "03")
 WORLD_FRAMES, WORLD_EVERY = 200, 10
@@ -67,8 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--model", action="append", required=True, metavar="NAME=PATH",
                    help="a model to measure (checkpoint .pt or exported .onnx) and its column name; repeat for more")
-    p.add_argument("--cases", nargs="+", choices=CASES, default=list(DEFAULT_CASES), metavar="CASE",
-                   help=f"which cases to measure (default {', '.join(DEFAULT_CASES)}; also: scale06)")
+    p.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES), metavar="CASE",
+                   help=f"which cases to measure (default all: {', '.join(CASES)})")
     p.add_argument("--shared", type=Path, default=SHARED, help="the shared data folder (default ../shared/data)")
     p.add_argument("--work", type=Path, default=REPO / "outputs" / "depth_targets",
                    help="one JSON per model and case, reused by the next run (default outputs/depth_targets)")
@@ -139,8 +131,6 @@ def measure(case: str, model: Path, args: argparse.Namespace, scratch: Path) -> 
             seq = Sequence(f"vo-synth {world}{' (varied look)' if look == 'varied' else ''}", root, world, 2, "gt")
             rows.append(depth_metrics(model, seq, WORLD_EVERY, grey=case == "grey"))
         return {"rows": rows}
-    if case == "scale06":
-        return _scale_steadiness(model, shared / "kitti", scratch)
     if case == "run06":
         rows = []
         for ba in (False, True):
@@ -170,36 +160,6 @@ def measure(case: str, model: Path, args: argparse.Namespace, scratch: Path) -> 
                 "path_units": float(steps.sum()), "forward": bool(z > 3.0 * max(abs(x), abs(y))),
                 "frames_per_s": int(info["num_frames"]) / wall}
     raise ValueError(case)
-
-
-def _unit_figures(scales: list[float]) -> dict:
-    """Frame-to-frame change and clip spread of a unit (median-scaling factors of consecutive images)."""
-    log_s = np.log(np.asarray(scales, dtype=np.float64))
-    steps = np.abs(np.diff(log_s))
-    return {"step_mean_pct": 100.0 * float(np.expm1(steps.mean())), "step_max_pct": 100.0 * float(np.expm1(steps.max())),
-            "clip_std_pct": 100.0 * float(np.expm1(log_s.std())),
-            "clip_range": float(np.exp(log_s.max() - log_s.min()))}
-
-
-def _scale_steadiness(model: Path, kitti: Path, scratch: Path) -> dict:
-    """The ``scale06`` case: the model's unit over the real clip 06 beside a constant's, and vo-run with
-    ``keyframe_scale=align``."""
-    from training.depth_eval import median_scales, odometry_samples
-    from training.depth_predict import load_predictor
-
-    samples = list(odometry_samples(kitti, "06", camera=0, reference="stereo"))
-    model_scales = median_scales(samples, load_predictor(model, "cpu"), protocol="dense")
-    constant_scales = median_scales(samples, lambda image: np.ones(image.shape[:2]), protocol="dense")
-    keep = [i for i, (m, c) in enumerate(zip(model_scales, constant_scales, strict=True)) if m and c]
-    argv = ["--root", str(kitti), "--seq", "06", "--camera", "0", "--depth", str(model), "--no-progress",
-            "--rerun", "off", "ba.enabled=false", "tracking.keyframe_scale=align"]
-    _, info, _ = _run(argv, scratch / "scale06")
-    ev = info.get("evaluation") or {}
-    return {"sequence": "KITTI 06 (real)", "protocol": "dense", "reference": "stereo", "images": len(keep),
-            "model": _unit_figures([model_scales[i] for i in keep]),
-            "constant": _unit_figures([constant_scales[i] for i in keep]),
-            "align": {"frames": int(info["num_frames"]), "failed": int(info["num_failed_frames"]),
-                      "ate_sim3_m": ev.get("ate_rmse_m[sim3]")}}
 
 
 def measure_cached(name: str, model: Path, case: str, args: argparse.Namespace, work: Path, *, redo: bool = False,
@@ -306,24 +266,6 @@ def page(models: dict[str, Path], results: dict[tuple[str, str], dict], cases: l
                 ok = d["failed"] <= 3 and d["forward"]
                 lines.append(f"- {n}: target at most 3 failures and a forward trajectory (z > 3 max(|x|, |y|)): "
                              f"{'met' if ok else 'not met'}")
-            lines.append("")
-        elif case == "scale06":
-            lines += ["## The network's unit on real KITTI 06 (camera 0, every frame)", "",
-                      "Per image, the median-scaling factor (SGBM reference / prediction, dense protocol): its mean and "
-                      "largest change between consecutive frames and its spread over the clip; a constant depth's factor "
-                      "is the scene's median depth. ATE after Sim(3) of vo-run (BA off) with the new keyframe's depth "
-                      "taken in the network's unit (`keyframe_scale=source`, the default: `run06`) and rescaled to the "
-                      "previous keyframe (`align`).", "",
-                      "| model | frame-to-frame change, mean / max (%) | spread over the clip (%) | largest / smallest | "
-                      "constant: change mean / max (%), spread (%) | ATE source (m) | ATE align (m) |",
-                      "|---|---|---|---|---|---|---|"]
-            for n, d in got.items():
-                m, c = d["model"], d["constant"]
-                run = results.get((n, "run06"))
-                source = next((r["ate_sim3_m"] for r in run["rows"] if not r["ba"]), None) if run else None
-                lines.append(f"| {n} | {m['step_mean_pct']:.1f} / {m['step_max_pct']:.1f} | {m['clip_std_pct']:.1f} | "
-                             f"{m['clip_range']:.2f} | {c['step_mean_pct']:.1f} / {c['step_max_pct']:.1f}, "
-                             f"{c['clip_std_pct']:.1f} | {_fmt(source)} | {_fmt(d['align']['ate_sim3_m'])} |")
             lines.append("")
     return "\n".join(lines)
 

@@ -323,29 +323,6 @@ def evaluate_with_baseline(
     return DepthEvaluation(DepthMetrics.mean(m for m, _ in valid), DepthMetrics.mean(c for _, c in valid), per_image)
 
 
-def median_scales(
-    samples: Iterable[tuple[np.ndarray, np.ndarray]],
-    predict: InverseDepthPredictor,
-    *,
-    protocol: str = "eigen",
-) -> list[float | None]:
-    """Per image, the factor median scaling applies: ``median(reference) / median(prediction)`` over the
-    pixels ``protocol`` evaluates (None: no valid pixel).
-
-    The abs rel of :func:`evaluate_with_baseline` forgives any change of this factor from image to image;
-    a tracker that takes the network's unit as it comes (``tracking.keyframe_scale=source``) does not, so
-    its spread over consecutive frames is the depth figure that matters for monocular VO.
-    """
-    scales: list[float | None] = []
-    for image, gt in samples:
-        inv_depth = np.asarray(predict(image), dtype=np.float64)
-        with np.errstate(divide="ignore"):
-            pred = resize_prediction(1.0 / inv_depth, gt.shape)
-        mask, _ = evaluation_mask(gt, pred, protocol)
-        scales.append(float(np.median(gt[mask]) / np.median(pred[mask])) if mask.any() else None)
-    return scales
-
-
 def kitti_object_samples(folder: str | os.PathLike, camera: int = 2) -> Iterable[tuple[np.ndarray, np.ndarray]]:
     """``(rgb, LiDAR depth)`` of every frame of a KITTI object layout (``image_2/``, ``velodyne/``, ``calib/``)."""
     from vo.data.images import read_image, to_rgb

@@ -82,3 +82,20 @@ def test_oracle_source_combines_the_models_prediction_with_the_frames_depth(budg
     assert source.needs_gt_depth and not out.metric
     np.testing.assert_allclose(out.depth, _variant(budget, "model-shape", p, g), rtol=1e-6)
     assert source.scales == [pytest.approx(float(np.median(g[g > 0] / p[g > 0])), rel=1e-5)]
+
+
+def test_oracle_source_takes_a_reference_source_in_the_place_of_rendered_depth(budget, depths):
+    p, g = depths
+
+    class Fixed:
+        def __init__(self, depth: np.ndarray) -> None:
+            self.depth = depth
+
+        def predict(self, frame: Frame) -> DepthMap:
+            return DepthMap.from_depth(self.depth, metric=False)
+
+    reference = np.where(g > 0, g, np.inf).astype(np.float32)  # stereo marks unknown pixels inf, not 0
+    frame = Frame(index=0, timestamp=0.0, image=np.zeros(g.shape, np.uint8), K=np.eye(3), depth=None)
+    source = budget.OracleDepthSource(Fixed(p), "model-scale", reference=Fixed(reference))
+    assert source.needs_stereo and not source.needs_gt_depth  # vo-run's reader then loads the right image
+    np.testing.assert_allclose(source.predict(frame).depth, _variant(budget, "model-scale", p, g), rtol=1e-6)

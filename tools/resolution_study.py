@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import sys
 import time
@@ -47,6 +48,8 @@ CASES = ("real06", "object", "worlds", "run06")
 STAGES = ("train", "measure", "page")
 STEPS = 1500
 FPS_GOAL = 20.0
+VAL_ABS_REL = "depth/abs_rel"  # the validation log's columns (vo-train's val_log.csv)
+VAL_CONSTANT = "depth_constant/abs_rel"
 
 
 @dataclass(frozen=True)
@@ -199,8 +202,11 @@ def page(variants: list[Variant], args: argparse.Namespace) -> Path:
     for v, _ in rows:
         val = args.runs / v.name / "val_log.csv"
         if val.is_file():
-            data = [r for r in read_csv(val) if r.get("abs_rel") == r.get("abs_rel")]
-            curves.append((v.name, [r["step"] for r in data], [r["abs_rel"] for r in data]))
+            data = [r for r in read_csv(val) if r.get(VAL_ABS_REL, math.nan) == r.get(VAL_ABS_REL, math.nan)]
+            curves.append((v.name, [r["step"] for r in data], [r[VAL_ABS_REL] for r in data]))
+            if len(curves) == 1 and data and VAL_CONSTANT in data[0]:
+                curves.append((f"constant depth ({v.name}'s images)", [r["step"] for r in data],
+                               [r[VAL_CONSTANT] for r in data]))
     fig = None
     if curves:
         fig = plot_curves(args.out.parent / "resolution" / "resolution_val.png", [

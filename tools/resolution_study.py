@@ -282,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown stage {unknown[0]!r} (choose from {', '.join(STAGES)})")
     stages = args.stages or list(STAGES)
     variants = [VARIANTS[n] for n in args.variants]
-    if not args.quick and not (args.shared / "kitti_raw").is_dir():
+    if not args.quick and {"train", "measure"} & set(stages) and not (args.shared / "kitti_raw").is_dir():
         raise SystemExit(f"{args.shared / 'kitti_raw'}: not found (the recipe's real drive; see ../shared/data/README.md)")
     if "train" in stages and not train(variants, args):
         return 3

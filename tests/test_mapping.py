@@ -241,3 +241,46 @@ def test_the_marginal_prior_is_the_leaving_keyframes_information(window) -> None
     mapper.marginal = prior
     T, affine, scale = mapper._state()
     assert prior.energy([k.index for k in mapper.keyframes], T, affine, scale) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_depth_check_corrects_wrong_priors_and_leaves_right_ones(window) -> None:
+    """A new keyframe whose prior is right on half its points and 40-60 % off on the rest: the search
+    in the previous keyframe contradicts no right point, finds a good share of the wrong ones and
+    starts them within a few percent of the truth, their prior weakened."""
+    gt, renders = window
+    mapper = LocalMapper(K_416, BAConfig(depth_check=True), metric=False)
+    mapper.keyframes.append(mapper._make_keyframe(FRAMES[0], renders[0][0], renders[0][1], gt[FRAMES[0]]))
+    mapper.check_depth = False  # build the new keyframe first, then spoil half its priors and check
+    kf = mapper._make_keyframe(FRAMES[1], renders[1][0], renders[1][1], gt[FRAMES[1]])
+    true = kf.inv_depth.copy()
+    rng = np.random.default_rng(0)
+    factor = np.where(rng.random(len(true)) < 0.5, 1.0, rng.choice([0.6, 1.6], len(true)))
+    kf.inv_depth, kf.prior = true * factor, kf.prior * factor
+    mapper._check_depth(kf, mapper.keyframes[0])
+    found = kf.confidence < 1.0
+    wrong = factor != 1.0
+    error = np.abs(kf.inv_depth / true - 1.0)
+    print(f"contradicted {found[wrong].mean():.2f} of the wrong points, {found[~wrong].mean():.3f} of the right; "
+          f"median error of the contradicted {np.median(error[found]):.4f}")
+    assert found[~wrong].mean() < 0.02 and found[wrong].mean() > 0.25
+    assert np.median(error[found]) < 0.03 and np.all(kf.confidence[found] == BAConfig().depth_check_weight)
+    np.testing.assert_array_equal(kf.inv_depth[~found], (true * factor)[~found])  # the rest keep their prior
+    assert mapper.summary()["keyframes"] == 0 and mapper.contradicted == int(found.sum())
+
+
+def test_the_depth_check_leaves_exact_depth_alone(window) -> None:
+    gt, renders = window
+    mapper = LocalMapper(K_416, BAConfig(depth_check=True), metric=False)
+    for i, (image, depth) in zip(FRAMES[:3], renders[:3], strict=True):
+        mapper.keyframes.append(mapper._make_keyframe(i, image, depth, gt[i]))
+    assert mapper.checked > 100 and mapper.contradicted <= 0.01 * mapper.checked
+    assert LocalMapper(K_416, BAConfig(depth_check=True), metric=True).check_depth is False  # metric depth is trusted
+
+
+def test_depth_check_settings_are_validated() -> None:
+    from vo.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="depth_check_range"):
+        BAConfig(depth_check_range=1.0)
+    with pytest.raises(ConfigError, match="depth_check_weight"):
+        BAConfig(depth_check_weight=0.0)

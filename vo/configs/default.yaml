@@ -76,6 +76,9 @@ ba:  # the local photometric bundle adjustment over the keyframe window (``vo.ma
   refine_depth: true  # rebuild each new keyframe's dense depth for the front end from the window's refined points projected into it (a smooth correction per 32-pixel cell); relative-unit depth only (correcting exact depth this way gave 1.77x the front end's ATE on a synthetic world).
   graph_information_scale: 1.0  # factor on the information of the oldest-to-newest relative pose handed to the pose graph; 0 adds none.
   marginalize: false  # keep what a keyframe leaving the window says about the others as a Schur-complement prior (DSO's marginalisation, no first-estimate Jacobians); false drops it (docs/mapping.md measures both).
+  depth_check: false  # search each new keyframe's points along their epipolar lines in the previous keyframe; a point the image clearly contradicts starts at the depth found, its prior weakened (vo/mapping/depth_check.py; relative-unit depth only).
+  depth_check_range: 2.0  # the search spans the prior's inverse depth divided and multiplied by this.
+  depth_check_weight: 0.01  # factor on a contradicted point's prior weight.
 rerun:  # the Rerun view.
   mode: "off"  # ``off``, ``save`` (write an .rrd, headless) or ``live`` (spawn or connect to a viewer).
   path: ""  # the .rrd file for ``save``; empty means ``OUT/NN.rrd``.

@@ -58,6 +58,12 @@ class BAConfig:
             keyframe of the window to the newest) handed to the pose graph; 0 adds none.
         marginalize: keep what a keyframe leaving the window says about the others as a
             quadratic prior (:mod:`vo.mapping.marginal`); off: drop it.
+        depth_check: search each new keyframe's points along their epipolar lines in the
+            previous keyframe (:mod:`vo.mapping.depth_check`); a point whose image clearly
+            contradicts its prior starts at the depth found, its prior weight times
+            ``depth_check_weight``. Relative-unit depth only (metric depth is trusted).
+        depth_check_range: the search spans the prior's inverse depth divided and multiplied by this.
+        depth_check_weight: factor on a contradicted point's prior weight (0 < w <= 1).
     """
 
     enabled: bool = False
@@ -77,6 +83,9 @@ class BAConfig:
     refine_depth: bool = True
     graph_information_scale: float = 1.0
     marginalize: bool = False
+    depth_check: bool = False
+    depth_check_range: float = 2.0
+    depth_check_weight: float = 0.01
 
     def __post_init__(self) -> None:
         if self.window < 2:
@@ -90,5 +99,9 @@ class BAConfig:
             raise ConfigError(f"ba.iterations must be at least 1, got {self.iterations}")
         if self.prior_scale not in ("auto", "free", "fixed"):
             raise ConfigError(f"ba.prior_scale must be auto, free or fixed, got {self.prior_scale!r}")
+        if self.depth_check_range <= 1.0:
+            raise ConfigError(f"ba.depth_check_range must be above 1, got {self.depth_check_range}")
+        if not 0.0 < self.depth_check_weight <= 1.0:
+            raise ConfigError(f"ba.depth_check_weight must be in (0, 1], got {self.depth_check_weight}")
         if self.block < 4:
             raise ConfigError(f"ba.block must be at least 4 pixels, got {self.block}")

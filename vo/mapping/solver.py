@@ -79,10 +79,10 @@ def photometric_equations(ev: Evaluation, obs: Observations, slots: int, num_poi
 
 
 def add_depth_prior(ne: NormalEquations, host: np.ndarray, inv_depth: np.ndarray, prior: np.ndarray,
-                    scale: np.ndarray, weight: float, active: np.ndarray) -> float:
+                    scale: np.ndarray, weight: float | np.ndarray, active: np.ndarray) -> float:
     """Add each active point's prior ``sqrt(w) (d / d_prior - s_host)`` (unit-free: a relative
-    inverse-depth error against the depth source, whose unit in the host is ``s_host``);
-    returns its cost ``sum r^2 / 2``."""
+    inverse-depth error against the depth source, whose unit in the host is ``s_host``; ``w``
+    one weight or one per point); returns its cost ``sum r^2 / 2``."""
     sw = np.sqrt(weight)
     r = np.where(active, sw * (inv_depth / prior - scale[host]), 0.0)
     jd = np.where(active, sw / prior, 0.0)

@@ -32,6 +32,7 @@ import numpy as np
 from vo.dvo import depth_edges
 from vo.geometry import se3_exp, se3_inverse
 from vo.mapping.config import BAConfig
+from vo.mapping.depth_check import epipolar_check
 from vo.mapping.marginal import MarginalPrior, marginalize_oldest
 from vo.mapping.photometric import Evaluation, Observations, evaluate
 from vo.mapping.points import PATTERN, image_gradients, select_points
@@ -70,6 +71,7 @@ class _Keyframe:
     gradient_weight: np.ndarray = field(default_factory=lambda: np.zeros((0, len(PATTERN))))
     active: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     observed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))  # factor on each point's prior weight
 
 
 @dataclass(frozen=True)
@@ -109,6 +111,8 @@ class LocalMapper:
         # Metric depth goes to the front end as it is: correcting exact depth with the window's
         # points (which carry the poses' errors) doubled the ATE on a synthetic world.
         self.refine_depth = config.refine_depth and not metric
+        self.check_depth = config.depth_check and not metric  # metric depth is trusted as it is
+        self.checked = self.contradicted = 0  # points searched and points the images contradicted
         self.keyframes: list[_Keyframe] = []
         self._history: list[tuple[float, int, int, int]] = []  # seconds, iterations, points, outliers
         self.marginal: MarginalPrior | None = None
@@ -158,7 +162,27 @@ class LocalMapper:
         kf.gradient_weight = c2 / (c2 + gx[qv, qu] ** 2 + gy[qv, qu] ** 2)
         kf.active = np.ones(len(u), bool)
         kf.observed = np.zeros(len(u), np.int32)
+        kf.confidence = np.ones(len(u))
+        if self.check_depth and self.keyframes and len(u):
+            self._check_depth(kf, self.keyframes[-1])
         return kf
+
+    def _check_depth(self, kf: _Keyframe, previous: _Keyframe) -> None:
+        """Points the previous keyframe's image contradicts (:mod:`vo.mapping.depth_check`) start
+        where the search found them, with their prior weakened by ``ba.depth_check_weight``."""
+        K_inv = np.linalg.inv(self.K)
+        u = kf.u[:, None] + PATTERN[None, :, 0]
+        v = kf.v[:, None] + PATTERN[None, :, 1]
+        rays = np.stack([K_inv[0, 0] * u + K_inv[0, 2], K_inv[1, 1] * v + K_inv[1, 2], np.ones_like(u)], axis=-1)
+        best, contradicted = epipolar_check(
+            rays.astype(np.float64), kf.inv_depth, kf.intensity.astype(np.float64), kf.gradient_weight,
+            np.stack([kf.T_world_cam, previous.T_world_cam]), np.stack([kf.affine, previous.affine]),
+            [kf.images, previous.images], self.K, self.config.huber_delta, search_range=self.config.depth_check_range,
+            min_scale=self.config.min_scale)
+        kf.inv_depth = np.where(contradicted, best, kf.inv_depth)
+        kf.confidence = np.where(contradicted, self.config.depth_check_weight, 1.0)
+        self.contradicted += int(contradicted.sum())
+        self.checked += len(contradicted)
 
     def _marginalize_oldest(self) -> None:
         """Replace the marginal prior by what the oldest keyframe, its points and the old prior
@@ -181,7 +205,7 @@ class LocalMapper:
                       affine, [k.images for k in self.keyframes], self.K, self.config.huber_delta, jacobians=True,
                       min_scale=self.config.min_scale)
         ne = photometric_equations(ev, obs, n, len(leaving))
-        add_depth_prior(ne, arrays["host"], arrays["inv_depth"], arrays["prior"], scale, self.prior_weight, leaving)
+        add_depth_prior(ne, arrays["host"], arrays["inv_depth"], arrays["prior"], scale, arrays["prior_weight"], leaving)
         if self.marginal is not None:
             self.marginal.add_to(ne, self._indices(), T, affine, scale)
         return ne, leaving
@@ -205,6 +229,7 @@ class LocalMapper:
             "intensity": np.concatenate([k.intensity for k in kfs]).astype(np.float64),
             "gradient_weight": np.concatenate([k.gradient_weight for k in kfs]),
             "active": np.concatenate([k.active for k in kfs]),
+            "prior_weight": self.prior_weight * np.concatenate([k.confidence for k in kfs]),
         }
 
     def _state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -227,7 +252,7 @@ class LocalMapper:
         ev = evaluate(obs, arrays["rays"], inv_depth, arrays["intensity"], arrays["gradient_weight"], T, affine,
                       [k.images for k in self.keyframes], self.K, self.config.huber_delta, jacobians=jacobians,
                       min_scale=self.config.min_scale)
-        sw = np.sqrt(self.prior_weight)
+        sw = np.sqrt(arrays["prior_weight"])
         r = np.where(arrays["active"], sw * (inv_depth / arrays["prior"] - scale[arrays["host"]]), 0.0)
         scale_a = np.array([255.0**2, 1.0]) * _AFFINE_PRIOR_WEIGHT
         cost = ev.cost + 0.5 * float(r @ r) + 0.5 * float(np.sum(scale_a * affine**2))
@@ -240,7 +265,7 @@ class LocalMapper:
     def _equations(self, arrays: dict[str, np.ndarray], obs: Observations, ev: Evaluation, T: np.ndarray,
                    affine: np.ndarray, scale: np.ndarray, inv_depth: np.ndarray) -> NormalEquations:
         ne = photometric_equations(ev, obs, len(self.keyframes), len(inv_depth))
-        add_depth_prior(ne, arrays["host"], inv_depth, arrays["prior"], scale, self.prior_weight,
+        add_depth_prior(ne, arrays["host"], inv_depth, arrays["prior"], scale, arrays["prior_weight"],
                         arrays["active"])
         add_affine_prior(ne, affine, _AFFINE_PRIOR_WEIGHT)
         if self.free_scale:
@@ -396,7 +421,8 @@ class LocalMapper:
         its = np.maximum(h[:, 1], 1)
         return {"keyframes": len(h), "seconds_per_keyframe": float(np.median(h[:, 0])),
                 "seconds_per_iteration": float(np.median(h[:, 0] / its)), "seconds_total": float(h[:, 0].sum()),
-                "points": float(h[:, 2].mean()), "outliers": float(h[:, 3].mean())}
+                "points": float(h[:, 2].mean()), "outliers": float(h[:, 3].mean()),
+                "contradicted_share": self.contradicted / self.checked if self.checked else 0.0}
 
     def points_world(self) -> np.ndarray:
         """(N, 3) world positions of the window's active points (for the viewer)."""

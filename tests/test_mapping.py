@@ -265,7 +265,7 @@ def test_the_depth_check_corrects_wrong_priors_and_leaves_right_ones(window) -> 
     assert found[~wrong].mean() < 0.02 and found[wrong].mean() > 0.25
     assert np.median(error[found]) < 0.03 and np.all(kf.confidence[found] == BAConfig().depth_check_weight)
     np.testing.assert_array_equal(kf.inv_depth[~found], (true * factor)[~found])  # the rest keep their prior
-    assert mapper.summary()["keyframes"] == 0 and mapper.contradicted == int(found.sum())
+    assert mapper.contradicted == int(found.sum()) and mapper.checked == len(found)
 
 
 def test_the_depth_check_leaves_exact_depth_alone(window) -> None:

@@ -170,12 +170,8 @@ class LocalMapper:
     def _check_depth(self, kf: _Keyframe, previous: _Keyframe) -> None:
         """Points the previous keyframe's image contradicts (:mod:`vo.mapping.depth_check`) start
         where the search found them, with their prior weakened by ``ba.depth_check_weight``."""
-        K_inv = np.linalg.inv(self.K)
-        u = kf.u[:, None] + PATTERN[None, :, 0]
-        v = kf.v[:, None] + PATTERN[None, :, 1]
-        rays = np.stack([K_inv[0, 0] * u + K_inv[0, 2], K_inv[1, 1] * v + K_inv[1, 2], np.ones_like(u)], axis=-1)
         best, contradicted = epipolar_check(
-            rays.astype(np.float64), kf.inv_depth, kf.intensity.astype(np.float64), kf.gradient_weight,
+            self._pattern_rays(kf.u, kf.v), kf.inv_depth, kf.intensity.astype(np.float64), kf.gradient_weight,
             np.stack([kf.T_world_cam, previous.T_world_cam]), np.stack([kf.affine, previous.affine]),
             [kf.images, previous.images], self.K, self.config.huber_delta, search_range=self.config.depth_check_range,
             min_scale=self.config.min_scale)
@@ -217,13 +213,10 @@ class LocalMapper:
 
     def _arrays(self) -> dict[str, np.ndarray]:
         kfs = self.keyframes
-        K_inv = np.linalg.inv(self.K)
         host = np.concatenate([np.full(len(k.u), s) for s, k in enumerate(kfs)])
-        u = np.concatenate([k.u for k in kfs])[:, None] + PATTERN[None, :, 0]
-        v = np.concatenate([k.v for k in kfs])[:, None] + PATTERN[None, :, 1]
-        rays = np.stack([K_inv[0, 0] * u + K_inv[0, 2], K_inv[1, 1] * v + K_inv[1, 2], np.ones_like(u)], axis=-1)
         return {
-            "host": host.astype(np.int64), "rays": rays.astype(np.float64),
+            "host": host.astype(np.int64),
+            "rays": self._pattern_rays(np.concatenate([k.u for k in kfs]), np.concatenate([k.v for k in kfs])),
             "inv_depth": np.concatenate([k.inv_depth for k in kfs]),
             "prior": np.concatenate([k.prior for k in kfs]),
             "intensity": np.concatenate([k.intensity for k in kfs]).astype(np.float64),
@@ -231,6 +224,14 @@ class LocalMapper:
             "active": np.concatenate([k.active for k in kfs]),
             "prior_weight": self.prior_weight * np.concatenate([k.confidence for k in kfs]),
         }
+
+    def _pattern_rays(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(P, 8, 3) normalised rays ``K^-1 (q, 1)`` of the pattern pixels around points (u, v)."""
+        K_inv = np.linalg.inv(self.K)
+        qu = u[:, None] + PATTERN[None, :, 0]
+        qv = v[:, None] + PATTERN[None, :, 1]
+        rays = np.stack([K_inv[0, 0] * qu + K_inv[0, 2], K_inv[1, 1] * qv + K_inv[1, 2], np.ones_like(qu)], axis=-1)
+        return rays.astype(np.float64)
 
     def _state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         kfs = self.keyframes

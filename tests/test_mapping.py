@@ -141,6 +141,34 @@ def test_perturbed_depths_are_recovered_by_the_images(window) -> None:
         assert seen.sum() > 50 and np.median(error) < 0.02
 
 
+def test_the_front_ends_depth_inherits_the_images_correction() -> None:
+    """Exact poses held, every keyframe's depth off by a smooth +-20 % field (a network's kind of
+    error): the window's points come out close to the truth, and so does the dense depth handed back
+    to the front end (measured: 7.6 % median shape error given, 2.3 % handed back; the earlier
+    32-pixel cell average handed back 6.9 %)."""
+    world = PlaneWorld(seed=1)
+    gt = forward_trajectory(15, seed=1)
+    mapper = LocalMapper(K_416, BAConfig(window=3, prior_weight=1e2), metric=False)
+    given, back = [], []
+    for i in range(0, 15, 2):
+        image, depth = world.render(gt[i])
+        vv, uu = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
+        field = 1.0 + 0.2 * np.sin(uu / 23.0 + i) * np.cos(vv / 17.0)
+        update = mapper.add_keyframe(i, image, (depth * field).astype(np.float32), gt[i], hold_poses=True)
+        if update.depth is None:
+            continue
+        ok = depth > 0
+        for out, d in ((given, depth * field), (back, update.depth)):
+            e = np.log(d[ok] / depth[ok])
+            out.append(np.median(np.abs(e - np.median(e))))
+        k = mapper.keyframes[-2]  # refined against the newest keyframe too
+        seen = k.active & (k.observed > 0)
+        true = 1.0 / world.render(gt[k.index])[1][k.v.astype(int), k.u.astype(int)]
+        assert seen.sum() > 100 and np.median(np.abs(k.inv_depth[seen] / true[seen] - 1.0)) < 0.02
+    print(f"median shape error of the dense depth: given {np.mean(given):.4f}, handed back {np.mean(back):.4f}")
+    assert np.mean(given) > 0.06 and np.mean(back) < 0.4 * np.mean(given)
+
+
 def test_an_exposure_change_is_absorbed_by_the_affine_parameters(window) -> None:
     gt = window[0]
     plain = _mapper(window, config=BAConfig(window=6), perturb_pose=0.5)
@@ -163,7 +191,7 @@ def synth_root(tmp_path_factory: pytest.TempPathFactory):
     return ensure_sequence(tmp_path_factory.mktemp("synth"), "05", frames=40, progress=False)
 
 
-def _run(root, overrides: list[str]):
+def _run(root, overrides: list[str], on_retire=None):
     from vo.config import load_config
     from vo.data.kitti import KittiOdometrySequence
     from vo.depth import make_depth_source
@@ -171,7 +199,8 @@ def _run(root, overrides: list[str]):
     from vo.run_config import RunConfig
 
     source = KittiOdometrySequence(root, "05", camera=2, with_depth=True)
-    return run_pipeline(source, make_depth_source("gt"), load_config(RunConfig, None, overrides), progress=False)
+    return run_pipeline(source, make_depth_source("gt"), load_config(RunConfig, None, overrides), progress=False,
+                        on_retire=on_retire)
 
 
 def test_ba_disabled_never_calls_the_mapper(synth_root, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -183,6 +212,17 @@ def test_ba_disabled_never_calls_the_mapper(synth_root, monkeypatch: pytest.Monk
     monkeypatch.setattr(vo.pipeline, "LocalMapper", refuse)
     result = _run(synth_root, ["ba.enabled=false", "max_frames=20"])
     assert result.mapping_stats is None and "mapping" not in {k for k, v in result.timings_s.items() if v > 0}
+
+
+def test_the_pipeline_hands_every_keyframe_leaving_the_window_to_on_retire(synth_root) -> None:
+    retired = []
+    result = _run(synth_root, ["ba.enabled=true", "ba.window=3", "max_frames=20"], on_retire=retired.append)
+    keyframes = result.frames.column("index")[result.frames.column("keyframe")]
+    assert len(keyframes) > 4
+    assert [r.index for r in retired] == list(keyframes[:-3])  # all but the three still in the window
+    for r in retired:
+        assert len(r.u) == len(r.prior_depth) == len(r.refined_depth) == len(r.observed) > 50
+        assert np.all(r.prior_depth > 0) and np.all(r.refined_depth > 0)
 
 
 @pytest.mark.slow

@@ -19,7 +19,7 @@ import logging
 import shutil
 import time
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -40,7 +40,7 @@ from vo.eval import TrajectoryEvaluation, evaluate_trajectory
 from vo.geometry import resize_intrinsics, se3_inverse
 from vo.graph import PoseGraph
 from vo.keyframe_map import KeyframeMap
-from vo.mapping import LocalMapper
+from vo.mapping import LocalMapper, RetiredKeyframe
 from vo.outputs import StagedOutputDir, write_json, write_map_ply, write_trajectories
 from vo.pose_buffer import PoseBuffer
 from vo.run_config import RunConfig
@@ -286,13 +286,15 @@ def run_pipeline(
     *,
     observer: FrameObserver | None = None,
     progress: bool = True,
+    on_retire: Callable[[RetiredKeyframe], None] | None = None,
 ) -> RunResult:
     """Track every frame of ``source`` (at most ``config.max_frames``) and optimise the pose graph.
 
     Frames are resized to ``config.working_size(source.native_size)`` (intrinsics follow); the
     depth source sees the working-size frame, or the native one with ``depth.native_resolution``.
     A failure mid-run ends the loop and is returned in :attr:`RunResult.failure` with everything
-    tracked until then (see the module docstring).
+    tracked until then (see the module docstring). ``on_retire`` receives each keyframe leaving
+    the bundle adjustment's window (:class:`vo.mapping.RetiredKeyframe`; measurement tools).
 
     Raises:
         DataError: the source gave no frame that could be tracked.
@@ -301,7 +303,7 @@ def run_pipeline(
     size = config.working_size(source.native_size)
     limit = config.max_frames or None
     total = len(source) if limit is None else min(limit, len(source)) if len(source) else limit
-    loop = _Loop(source, depth_source, config, timer, observer, size)
+    loop = _Loop(source, depth_source, config, timer, observer, size, on_retire)
     bar = tqdm(total=total or None, unit="frame", disable=not progress, dynamic_ncols=True)
     start = time.perf_counter()
     frames_iter = source.stream()
@@ -334,9 +336,10 @@ class _Loop:
     still hand over everything tracked so far)."""
 
     def __init__(self, source: FrameSource, depth_source: DepthSource, config: RunConfig, timer: StageTimer,
-                 observer: FrameObserver | None, size: tuple[int, int]) -> None:
+                 observer: FrameObserver | None, size: tuple[int, int],
+                 on_retire: Callable[[RetiredKeyframe], None] | None = None) -> None:
         self.source, self.depth_source, self.config, self.timer = source, depth_source, config, timer
-        self.observer, self.size = observer, size
+        self.observer, self.size, self.on_retire = observer, size, on_retire
         self.frames = FrameLog()
         self.tracker: Tracker | None = None
         self.graph: PoseGraph | None = None
@@ -416,7 +419,8 @@ class _Loop:
         voxel = _map_voxel_size(config, depth)
         if config.map.enabled:
             self.final_map = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
-        self.mapper = LocalMapper(work.K, config.ba, metric=metric) if config.ba.enabled else None
+        self.mapper = (LocalMapper(work.K, config.ba, metric=metric, on_retire=self.on_retire)
+                       if config.ba.enabled else None)
         self.tracker = Tracker(work.K, config.tracking,
                                None if self.graph is None else _TimedGraph(self.graph, self.timer),
                                point_map=self.final_map,

@@ -5,6 +5,6 @@ Keyframes in (pose, image, the depth source's depth), refined keyframe poses and
 """
 
 from vo.mapping.config import BAConfig
-from vo.mapping.window import LocalMapper, MapperUpdate
+from vo.mapping.window import LocalMapper, MapperUpdate, RetiredKeyframe
 
-__all__ = ["BAConfig", "LocalMapper", "MapperUpdate"]
+__all__ = ["BAConfig", "LocalMapper", "MapperUpdate", "RetiredKeyframe"]

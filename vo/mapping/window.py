@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -51,7 +52,7 @@ from vo.mapping.solver import (
 logger = logging.getLogger(__name__)
 
 _AFFINE_PRIOR_WEIGHT = 1.0
-_CORRECTION_CELL = 32  # pixels per cell of the dense depth correction
+_CORRECTION_SPACINGS = 1.0  # Gaussian of the dense depth correction, in mean point spacings
 
 
 @dataclass
@@ -72,6 +73,7 @@ class _Keyframe:
     active: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     observed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))  # factor on each point's prior weight
+    front_depth: np.ndarray | None = None  # the dense depth handed to the front end
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,33 @@ class MapperUpdate:
     stats: dict[str, float]
 
 
+@dataclass(frozen=True)
+class RetiredKeyframe:
+    """A keyframe's points as they leave the window, for measuring what the window did to them.
+
+    Attributes:
+        index: the keyframe's frame index.
+        u, v: (P,) its points' pixels.
+        prior_depth: (P,) the depth it came with at those pixels (trajectory units).
+        refined_depth: (P,) the window's last estimate (trajectory units).
+        observed: (P,) other keyframes each point was compared in at the last adjustment.
+        active: (P,) False for points dropped as outliers.
+        depth: (H, W) the dense depth it came with (trajectory units, 0 = none).
+        front_depth: (H, W) the dense depth the front end tracked against (the refined one, or
+            ``depth`` where there was none).
+    """
+
+    index: int
+    u: np.ndarray
+    v: np.ndarray
+    prior_depth: np.ndarray
+    refined_depth: np.ndarray
+    observed: np.ndarray
+    active: np.ndarray
+    depth: np.ndarray
+    front_depth: np.ndarray
+
+
 class LocalMapper:
     """The window (module docstring). Feed keyframes with :meth:`add_keyframe`.
 
@@ -100,10 +129,14 @@ class LocalMapper:
         K: 3x3 intrinsics of the images (pixels).
         config: settings.
         metric: whether the depth is metric (then every prior keeps scale 1 with ``auto``).
+        on_retire: called with each keyframe leaving the window (measurement tools:
+            ``tools/mapping_points.py``).
     """
 
-    def __init__(self, K: np.ndarray, config: BAConfig | None = None, *, metric: bool = True) -> None:
+    def __init__(self, K: np.ndarray, config: BAConfig | None = None, *, metric: bool = True,
+                 on_retire: Callable[[RetiredKeyframe], None] | None = None) -> None:
         self.K = np.asarray(K, dtype=np.float64)
+        self.on_retire = on_retire
         config = config or BAConfig()
         self.config = config
         self.free_scale = config.prior_scale == "free" or (config.prior_scale == "auto" and not metric)
@@ -117,22 +150,32 @@ class LocalMapper:
         self._history: list[tuple[float, int, int, int]] = []  # seconds, iterations, points, outliers
         self.marginal: MarginalPrior | None = None
 
-    def add_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, T_world_cam: np.ndarray) -> MapperUpdate:
-        """Add a keyframe (its depth in the trajectory's unit, 0 = none), optimise the window."""
+    def add_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, T_world_cam: np.ndarray, *,
+                     hold_poses: bool = False) -> MapperUpdate:
+        """Add a keyframe (its depth in the trajectory's unit, 0 = none), optimise the window
+        (``hold_poses``: every pose as given, for measurements with exact poses)."""
         start = time.perf_counter()
         cfg = self.config
         if len(self.keyframes) == cfg.window:
             if cfg.marginalize:
                 self._marginalize_oldest()
-            self.keyframes.pop(0)
+            self._retire(self.keyframes.pop(0))
         kf = self._make_keyframe(index, gray, depth, T_world_cam)
         self.keyframes.append(kf)
-        stats = self.optimize()
+        stats = self.optimize(hold_poses=hold_poses)
         stats["seconds"] = time.perf_counter() - start
         self._history.append((stats["seconds"], int(stats["iterations"]), int(stats["points"]), int(stats["outliers"])))
         refined = self._refined_depth(kf) if self.refine_depth and len(self.keyframes) > 1 else None
+        kf.front_depth = kf.depth if refined is None else refined
         return MapperUpdate(poses={k.index: k.T_world_cam.copy() for k in self.keyframes}, depth=refined,
                             relative=self._relative(stats), stats=stats)
+
+    def _retire(self, kf: _Keyframe) -> None:
+        if self.on_retire is not None:
+            self.on_retire(RetiredKeyframe(index=kf.index, u=kf.u.copy(), v=kf.v.copy(), prior_depth=1.0 / kf.prior,
+                                           refined_depth=1.0 / kf.inv_depth, observed=kf.observed.copy(),
+                                           active=kf.active.copy(), depth=kf.depth,
+                                           front_depth=kf.depth if kf.front_depth is None else kf.front_depth))
 
     def _make_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, T_world_cam: np.ndarray) -> _Keyframe:
         g = np.asarray(gray, dtype=np.float32)
@@ -374,11 +417,12 @@ class LocalMapper:
 
     def _refined_depth(self, kf: _Keyframe) -> np.ndarray:
         """The new keyframe's depth corrected by the window's refined points: every active,
-        observed point of the other keyframes projected into it (their refined depth against
-        the source's depth at the pixel they land on), and its own points; the log ratio of
-        refined to given depth is averaged per cell of 32 pixels (cells without points take the
-        median of all), smoothed, and applied to the dense depth (DSO tracks against the window's
-        projected points; our DVO needs a dense map)."""
+        observed point of the window (its own included) projected into it, with the log ratio of
+        its refined depth to the source's depth at the pixel it lands on; the ratios are spread over
+        the image by normalised convolution (a Gaussian of :data:`_CORRECTION_SPACINGS` times the
+        points' mean spacing; far from any point the correction falls back to their median) and
+        applied to the dense depth (DSO tracks against the window's projected points; our DVO
+        needs a dense map)."""
         H, W = kf.depth.shape
         us, vs, ratios = [], [], []
         T_cam_world = se3_inverse(kf.T_world_cam)
@@ -404,13 +448,15 @@ class LocalMapper:
         if not us or sum(len(r) for r in ratios) < 10:
             return (kf.depth / np.float32(kf.scale)).astype(np.float32)
         u, v, log_ratio = np.concatenate(us), np.concatenate(vs), np.concatenate(ratios)
-        rows, cols = -(-H // _CORRECTION_CELL), -(-W // _CORRECTION_CELL)
-        cell = (v // _CORRECTION_CELL) * cols + u // _CORRECTION_CELL
-        total = np.bincount(cell, weights=log_ratio, minlength=rows * cols)
-        count = np.bincount(cell, minlength=rows * cols)
-        grid = np.where(count > 0, total / np.maximum(count, 1), np.median(log_ratio)).reshape(rows, cols)
-        grid = cv2.GaussianBlur(grid.astype(np.float32), (3, 3), 0)
-        dense = cv2.resize(grid, (W, H), interpolation=cv2.INTER_LINEAR)
+        pixel = v * W + u
+        mass = np.bincount(pixel, minlength=H * W).reshape(H, W).astype(np.float32)
+        total = np.bincount(pixel, weights=log_ratio, minlength=H * W).reshape(H, W).astype(np.float32)
+        sigma = _CORRECTION_SPACINGS * float(np.sqrt(H * W / len(log_ratio)))
+        mass = cv2.GaussianBlur(mass, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+        total = cv2.GaussianBlur(total, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+        floor = np.float32(0.25 / (2.0 * np.pi * sigma**2))  # a quarter of one point's peak
+        median = np.float32(np.median(log_ratio))
+        dense = (total + floor * median) / (mass + floor)
         return (kf.depth * np.exp(dense)).astype(np.float32)
 
     def summary(self) -> dict[str, float]:

@@ -169,6 +169,24 @@ def test_the_front_ends_depth_inherits_the_images_correction() -> None:
     assert np.mean(given) > 0.06 and np.mean(back) < 0.4 * np.mean(given)
 
 
+def test_a_point_gone_astray_does_not_reach_the_front_ends_depth(window) -> None:
+    """A long drive handed the front end a depth 7e11 times too far where one window point had run
+    off to near-zero inverse depth; such a point (and an occluded one) is left out of the correction."""
+    gt, renders = window
+    mapper = LocalMapper(K_416, BAConfig(), metric=False)
+    for i, (image, depth) in zip(FRAMES[:3], renders[:3], strict=True):
+        mapper.add_keyframe(i, image, depth, gt[i], hold_poses=True)
+    older = mapper.keyframes[0]
+    seen = np.flatnonzero(older.active & (older.observed > 0))
+    older.inv_depth[seen[:5]] = 1e-12  # run off to infinity
+    older.inv_depth[seen[5:10]] *= 3.0  # three times nearer: it would land on what occludes it
+    newest = mapper.keyframes[-1]
+    refined = mapper._refined_depth(newest)
+    ok = newest.depth > 0
+    ratio = refined[ok] / newest.depth[ok]
+    assert np.all(np.isfinite(refined)) and ratio.max() < 1.05 and ratio.min() > 0.95  # exact depth stays
+
+
 def test_an_exposure_change_is_absorbed_by_the_affine_parameters(window) -> None:
     gt = window[0]
     plain = _mapper(window, config=BAConfig(window=6), perturb_pose=0.5)

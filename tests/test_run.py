@@ -311,6 +311,19 @@ def test_keyframe_map_is_voxel_downsampled_and_capped(rng: np.random.Generator) 
     assert 0 < len(capped.points()[0]) <= 200 and capped.voxel_size in (2.0, 4.0)  # 5^3..6^3 cells at 2
 
 
+def test_keyframe_map_survives_a_point_far_out() -> None:
+    """A long drive crashed in open3d ("voxel_size is too small") when one keyframe's depth held a
+    point 1e11 units out: more voxels per axis than int32 indexes. The map coarsens instead."""
+    from vo.keyframe_map import KeyframeMap
+
+    points = np.array([[0.0, 0.0, 1.0], [0.5, 0.0, 1.0], [0.0, 0.0, 1e11]])
+    kmap = KeyframeMap(voxel_size=0.01, max_points=1000)
+    kmap.add(points, np.full((3, 3), 100, np.uint8))
+    xyz, _ = kmap.points()
+    assert len(xyz) >= 2 and np.isclose(xyz[:, 2].max(), 1e11)
+    assert 1e11 / kmap.voxel_size < 2**31 and kmap.voxel_size < 1e11 / 2**29  # only as coarse as needed
+
+
 @pytest.mark.slow
 def test_camera_height_gives_metric_scale_end_to_end(synth_root: Path, tmp_path: Path,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:

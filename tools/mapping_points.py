@@ -8,8 +8,9 @@ pixels, in three settings that separate the window from the poses it is given:
 
 - ``pipeline``: vo-run's pipeline with ``ba.enabled=true`` and the shipped model (the front end's
   poses, as a user runs it);
-- ``exact-free``: the same keyframes (the frames the pipeline made keyframes), handed to a window at
-  the ground-truth poses, poses free in the adjustment;
+- ``exact-free``: the same keyframes (the frames the pipeline made keyframes), handed to a window
+  as a perfect front end would: each new keyframe at the previous keyframe's estimate times the
+  exact motion between them; poses free in the adjustment;
 - ``exact-held``: the same, every pose held at the ground truth (only depths, brightness and scales
   move): what the images can say about the depth when the motion is known.
 
@@ -155,11 +156,13 @@ def run_exact_setting(world: _World, model: Any, keyframes: list[int], *, hold_p
     """The pipeline's keyframes handed to a window at the ground-truth poses (module docstring)."""
     from vo.data.frame import resize_frame
     from vo.data.images import to_gray
+    from vo.geometry import se3_inverse
     from vo.mapping import LocalMapper
 
     retired: list[RetiredKeyframe] = []
     mapper: LocalMapper | None = None
     unit = None
+    gt = world.source.gt.T_world_cam
     for index in keyframes:
         work = resize_frame(world.source[index], world.size)
         p = model.predict(work).resized(world.size).depth
@@ -168,7 +171,10 @@ def run_exact_setting(world: _World, model: Any, keyframes: list[int], *, hold_p
             ok = (p > 0) & (ref > 0)
             unit = float(np.median(ref[ok] / p[ok]))
             mapper = LocalMapper(work.K, world.config.ba, metric=False, on_retire=retired.append)
-        T = world.source.gt.T_world_cam[index]
+        T = gt[index]
+        if mapper.keyframes:  # the exact motion from the previous keyframe's estimate: a perfect front end
+            prev = mapper.keyframes[-1]
+            T = prev.T_world_cam @ se3_inverse(gt[prev.index]) @ gt[index]
         mapper.add_keyframe(index, to_gray(work.image), (p * unit).astype(np.float32), T, hold_poses=hold_poses)
     return retired
 
@@ -194,8 +200,8 @@ def page(results: dict[str, dict[str, Any]], datasets: list[str]) -> str:
              "`ba.enabled=true`, the shipped model's depth as the prior), against the true depth (vo-synth: "
              "rendered; real KITTI: SGBM stereo, camera 0). Error: per keyframe, the log ratio to the true depth "
              "minus its median over the keyframe's points (shape only); `const` is a constant depth measured the "
-             "same way. Settings: `pipeline` = vo-run's front-end poses; `exact-free` = the same keyframes at the "
-             "ground-truth poses, poses free; `exact-held` = poses held at the ground truth. See the tool's "
+             "same way. Settings: `pipeline` = vo-run's front-end poses; `exact-free` = the same keyframes, each entering at "
+             "the exact motion from the previous keyframe's estimate (a perfect front end), poses free; `exact-held` = poses held at the ground truth. See the tool's "
              "docstring.", "",
              "| data | setting | keyframes | points | observed | median abs error, observed: const / prior / refined "
              "| within 5 %, observed: prior / refined | median abs error, all: prior / refined "

@@ -9,13 +9,16 @@ import open3d as o3d
 
 log = logging.getLogger(__name__)
 
+_MAX_VOXELS_PER_AXIS = 2**31 - 1
+
 
 class KeyframeMap:
     """World points and colours of keyframes, voxel-downsampled (open3d) and capped in size.
 
     Memory is bounded by ``max_points``: whenever the map passes it after downsampling, the voxel
     edge doubles and the map is downsampled again, so long sequences keep a coarser map rather
-    than a bigger one.
+    than a bigger one. The edge also doubles when the map spans more voxels than open3d can index
+    (int32 per axis), so that a few points far out cannot stop a run.
 
     Args:
         voxel_size: voxel edge in world units (> 0).
@@ -60,6 +63,10 @@ class KeyframeMap:
         points = np.concatenate([self._points, *(p for p, _ in self._pending)])
         colors = np.concatenate([self._colors, *(c for _, c in self._pending)])
         self._pending, self._pending_count = [], 0
+        extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
+        while extent / self.voxel_size >= _MAX_VOXELS_PER_AXIS:  # open3d indexes voxels with int32
+            self.voxel_size *= 2.0
+            log.warning("map spans %.4g units (a point far out?): voxel size doubled to %.4g", extent, self.voxel_size)
         cloud = self._cloud(points, colors).voxel_down_sample(self.voxel_size)
         while len(cloud.points) > self.max_points:
             self.voxel_size *= 2.0

@@ -53,6 +53,7 @@ logger = logging.getLogger(__name__)
 
 _AFFINE_PRIOR_WEIGHT = 1.0
 _CORRECTION_SPACINGS = 1.0  # Gaussian of the dense depth correction, in mean point spacings
+_CORRECTION_MAX = 2.0  # a point's refined depth this many times nearer or farther than the pixel it lands on is left out
 
 
 @dataclass
@@ -418,7 +419,8 @@ class LocalMapper:
     def _refined_depth(self, kf: _Keyframe) -> np.ndarray:
         """The new keyframe's depth corrected by the window's refined points: every active,
         observed point of the window (its own included) projected into it, with the log ratio of
-        its refined depth to the source's depth at the pixel it lands on; the ratios are spread over
+        its refined depth to the source's depth at the pixel it lands on (ratios beyond a factor of
+        :data:`_CORRECTION_MAX` are occlusions or points gone astray, and left out); the ratios are spread over
         the image by normalised convolution (a Gaussian of :data:`_CORRECTION_SPACINGS` times the
         points' mean spacing; far from any point the correction falls back to their median) and
         applied to the dense depth (DSO tracks against the window's projected points; our DVO
@@ -442,9 +444,13 @@ class LocalMapper:
             inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
             given = kf.depth[v[inside], u[inside]]
             has = given > 0
-            us.append(u[inside][has])
-            vs.append(v[inside][has])
-            ratios.append(np.log(z[inside][has] / given[has]))
+            ratio = np.log(z[inside][has] / given[has])
+            # A point landing on a surface more than _CORRECTION_MAX nearer or farther than itself is
+            # an occlusion or a point gone astray, not a correction: left out.
+            keep = np.abs(ratio) <= np.log(_CORRECTION_MAX)
+            us.append(u[inside][has][keep])
+            vs.append(v[inside][has][keep])
+            ratios.append(ratio[keep])
         if not us or sum(len(r) for r in ratios) < 10:
             return (kf.depth / np.float32(kf.scale)).astype(np.float32)
         u, v, log_ratio = np.concatenate(us), np.concatenate(vs), np.concatenate(ratios)

@@ -191,11 +191,11 @@ def _f(x: float | None, spec: str = ".3f") -> str:
     return "-" if x is None or not np.isfinite(x) else format(x, spec)
 
 
-def page(results: dict[str, dict[str, Any]], datasets: list[str]) -> str:
-    """The Markdown page of every measured world and setting."""
-    info = machine()
+def page(results: dict[str, dict[str, Any]], datasets: list[str], info: dict[str, Any]) -> str:
+    """The Markdown page of every measured world and setting (``info``: :func:`bench.machine` of the
+    last measurement)."""
     lines = ["# Do the images correct the depth? The window's points against the true depth", "",
-             f"Written by `python tools/mapping_points.py` (revision {info['git_revision']}; CPU: {info['cpu_line']}). Each keyframe's points as they leave "
+             f"Written by `python tools/mapping_points.py` (last measured at revision {info['git_revision']}; {info['cpu_line']}). Each keyframe's points as they leave "
              "the bundle adjustment's window (7 keyframes, defaults of `vo/configs/default.yaml` with "
              "`ba.enabled=true`, the shipped model's depth as the prior), against the true depth (vo-synth: "
              "rendered; real KITTI: SGBM stereo, camera 0). Error: per keyframe, the log ratio to the true depth "
@@ -278,14 +278,17 @@ def main() -> None:
     for f in sorted(args.work.glob("*.json")):
         results.update(json.loads(f.read_text()))
     json_path = args.json or args.page.with_suffix(".json")
+    info = json.loads(json_path.read_text()).get("machine") if json_path.is_file() else None
 
     def save(key: str, value: dict[str, Any]) -> None:
+        nonlocal info
         results[key] = value
         tmp = args.work / f".{key.replace('/', '_')}.tmp"
         tmp.write_text(json.dumps({key: value}, indent=1))
         tmp.replace(args.work / f"{key.replace('/', '_')}.json")
-        args.page.write_text(page(results, datasets))
-        json_path.write_text(json.dumps({"machine": machine(), "results": results}, indent=1))
+        info = machine()
+        args.page.write_text(page(results, datasets, info))
+        json_path.write_text(json.dumps({"machine": info, "results": results}, indent=1))
 
     bar = tqdm(total=len(datasets) * len(SETTINGS), disable=args.no_progress, unit="run")
     for d in datasets:
@@ -303,6 +306,7 @@ def main() -> None:
             save(f"{d}/{s}", measure(world, run_exact_setting(world, model, keyframes, hold_poses=hold)))
             bar.update()
     bar.close()
+    args.page.write_text(page(results, datasets, info or machine()))  # also when nothing was left to measure
     print(f"wrote {args.page} and {json_path}")
 
 

@@ -153,7 +153,9 @@ def run_pipeline_setting(world: _World, model: Any) -> tuple[list[RetiredKeyfram
 
 
 def run_exact_setting(world: _World, model: Any, keyframes: list[int], *, hold_poses: bool) -> list[RetiredKeyframe]:
-    """The pipeline's keyframes handed to a window at the ground-truth poses (module docstring)."""
+    """The pipeline's keyframes handed to a window, each entering at the exact motion from the
+    previous keyframe's estimate (``hold_poses``: every pose stays at the ground truth); the model's
+    depth at one constant scale (module docstring)."""
     from vo.data.frame import resize_frame
     from vo.data.images import to_gray
     from vo.geometry import se3_inverse
@@ -180,6 +182,7 @@ def run_exact_setting(world: _World, model: Any, keyframes: list[int], *, hold_p
 
 
 def measure(world: _World, retired: list[RetiredKeyframe]) -> dict[str, float]:
+    """:func:`summarise` of the retired keyframes against the world's true depth."""
     errors = [e for kf in retired if (e := keyframe_errors(kf, world.reference(kf.index))) is not None]
     return summarise(errors)
 

@@ -14,7 +14,7 @@ from vo.geometry import rotation_angle_deg, se3_exp, se3_inverse
 from vo.mapping import BAConfig, LocalMapper
 from vo.mapping.photometric import Observations, evaluate
 from vo.mapping.points import image_gradients
-from vo.mapping.solver import solve_dense, solve_schur
+from vo.mapping.solver import BLOCK, photometric_equations, solve_dense, solve_schur
 
 FRAMES = (0, 2, 4, 6, 8, 10)
 
@@ -93,7 +93,7 @@ def test_jacobians_match_finite_differences() -> None:
                 am[slot, k - 6] -= eps
             plus, minus = run(Tp, ap, arrays["inv_depth"]), run(Tm, am, arrays["inv_depth"])
             numeric = (plus.residual - minus.residual) / (2 * eps)
-            analytic = (np.where((obs.host == slot)[:, None], base.J_host[..., k], 0.0)
+            analytic = (np.where((obs.host == slot)[:, None], base.host_jacobian()[..., k], 0.0)
                         + np.where((obs.target == slot)[:, None], base.J_target[..., k], 0.0))
             ok = base.in_view & plus.in_view & minus.in_view
             rel = np.abs(numeric - analytic)[ok] / (np.abs(numeric)[ok] + 1e-3)
@@ -103,6 +103,34 @@ def test_jacobians_match_finite_differences() -> None:
     numeric = (plus.residual - minus.residual) / (2e-3 * d[obs.point][:, None])
     ok = base.in_view & plus.in_view & minus.in_view
     assert np.median(np.abs(numeric - base.J_depth)[ok] / (np.abs(numeric)[ok] + 1e-3)) < 2e-3
+
+
+def test_the_normal_equations_are_those_of_the_stacked_jacobian(window) -> None:
+    """The host blocks come from the target's through the pair's host map; against the explicit
+    ``J^T W J`` and ``J^T W r`` of every residual's full row (host and target columns, inverse depth)."""
+    mapper = _mapper(window, config=BAConfig(points=150, window=6), perturb_pose=1.0, perturb_depth=0.1)
+    mapper.keyframes[2].affine = np.array([0.1, -4.0])
+    arrays = mapper._arrays()
+    S, P = len(mapper.keyframes), len(arrays["host"])
+    obs = Observations.all_pairs(arrays["host"], arrays["active"], S)
+    T, affine, _ = mapper._state()
+    ev = evaluate(obs, arrays["rays"], arrays["inv_depth"], arrays["intensity"], arrays["gradient_weight"], T, affine,
+                  [k.images for k in mapper.keyframes], K_416, 9.0, jacobians=True)
+    J_h = ev.host_jacobian()
+    M = len(obs.point)
+    J = np.zeros((M, 8, BLOCK * S + P))
+    for m in range(M):
+        J[m, :, BLOCK * obs.host[m]:BLOCK * obs.host[m] + 8] = J_h[m]
+        J[m, :, BLOCK * obs.target[m]:BLOCK * obs.target[m] + 8] = ev.J_target[m]
+        J[m, :, BLOCK * S + obs.point[m]] = ev.J_depth[m]
+    J, w, r = J.reshape(M * 8, -1), ev.weight.reshape(-1), ev.residual.reshape(-1)
+    H, b = (J.T * w) @ J, (J.T * w) @ r
+    ne = photometric_equations(ev, obs, S, P)
+    C = BLOCK * S
+    assert np.count_nonzero(ev.in_view) > 1000
+    for got, want in ((ne.Hcc, H[:C, :C]), (ne.bc, b[:C]), (ne.Hcp, H[:C, C:]), (ne.Hpp, np.diag(H[C:, C:])),
+                      (ne.bp, b[C:])):
+        assert np.abs(got - want).max() <= 1e-9 * np.abs(want).max()
 
 
 def test_the_schur_step_equals_the_dense_step(window) -> None:

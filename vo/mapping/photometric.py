@@ -23,7 +23,7 @@ Perturbations: keyframe poses on the right, ``T_world_k <- T_world_k exp(delta_k
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -45,30 +45,63 @@ class Observations:
     point: np.ndarray
     host: np.ndarray
     target: np.ndarray
+    _pairs: list[tuple[int, int, np.ndarray | slice]] | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def all_pairs(cls, host_of_point: np.ndarray, active: np.ndarray, slots: int) -> Observations:
-        """Each active point in every keyframe of the window but its host."""
+        """Each active point in every keyframe of the window but its host, grouped by (host, target)."""
         points = np.flatnonzero(active)
-        targets = np.arange(slots)
-        p = np.repeat(points, slots)
-        t = np.tile(targets, len(points))
+        p = np.tile(points, slots)
+        t = np.repeat(np.arange(slots), len(points))
         keep = host_of_point[p] != t
-        return cls(point=p[keep], host=host_of_point[p[keep]], target=t[keep])
+        p, t = p[keep], t[keep]
+        h = host_of_point[p]
+        order = np.argsort(h * slots + t, kind="stable")
+        return cls(point=p[order], host=h[order], target=t[order])
+
+    def pairs(self) -> list[tuple[int, int, np.ndarray | slice]]:
+        """``(host, target, rows)`` of each (host, target) pair; ``rows`` is a slice where the
+        pair's observations are contiguous (as :meth:`all_pairs` makes them); computed once."""
+        if self._pairs is not None:
+            return self._pairs
+        if not len(self.point):
+            self._pairs = []
+            return self._pairs
+        key = self.host * (int(max(self.host.max(), self.target.max())) + 1) + self.target
+        order = np.argsort(key, kind="stable")
+        bounds = np.flatnonzero(np.diff(key[order])) + 1
+        out: list[tuple[int, int, np.ndarray | slice]] = []
+        for rows in np.split(order, bounds):
+            contiguous = rows[-1] - rows[0] + 1 == len(rows) and np.all(np.diff(rows) == 1)
+            out.append((int(self.host[rows[0]]), int(self.target[rows[0]]),
+                        slice(int(rows[0]), int(rows[-1]) + 1) if contiguous else rows))
+        self._pairs = out
+        return out
 
 
 @dataclass
 class Evaluation:
     """Residuals (M, 8) and weights (M, 8) of the observations (0 where not in view); with
-    ``jacobians``, also the host and target blocks (M, 8, 8) and the inverse-depth column (M, 8)."""
+    ``jacobians``, also the target block (M, 8, 8), the inverse-depth column (M, 8) and, per
+    (host, target) pair of ``pairs``, the (8, 8) map from the target block to the host block
+    (:meth:`host_jacobian`)."""
 
     residual: np.ndarray
     weight: np.ndarray
     in_view: np.ndarray
     cost: float
-    J_host: np.ndarray | None = None
+    pairs: list[tuple[int, int, np.ndarray | slice]] = field(default_factory=list)
     J_target: np.ndarray | None = None
     J_depth: np.ndarray | None = None
+    host_maps: np.ndarray | None = None
+
+    def host_jacobian(self) -> np.ndarray:
+        """(M, 8, 8) Jacobians of the residuals in the host's pose and affine parameters."""
+        assert self.J_target is not None and self.host_maps is not None
+        J = np.empty_like(self.J_target)
+        for (_, _, rows), A in zip(self.pairs, self.host_maps, strict=True):
+            J[rows] = self.J_target[rows] @ A
+        return J
 
 
 def huber_weight(residual: np.ndarray, delta: float) -> np.ndarray:
@@ -119,66 +152,71 @@ def evaluate(
     """
     p, h, t = obs.point, obs.host, obs.target
     M, n_pat = len(p), rays.shape[1]
+    pairs = obs.pairs()
     T_inv = np.linalg.inv(T_world)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     x = rays[p]  # (M, 8, 3)
     d = inv_depth[p][:, None, None]
-    X = x / d
-    Xp = np.empty_like(X)
-    R_obs = np.empty((M, 3, 3))
+    Rx = np.empty_like(x)  # R x~: the ray turned into the target, for the inverse-depth column
+    Xp = np.empty_like(x)
     sampled = np.empty((M, n_pat, 3), np.float32)
-    pair = h * len(T_world) + t
-    order = np.argsort(pair, kind="stable")
-    bounds = np.flatnonzero(np.diff(pair[order])) + 1
-    for rows in np.split(order, bounds) if M else []:
-        T_th = T_inv[t[rows[0]]] @ T_world[h[rows[0]]]  # one rigid motion per (host, target) pair
-        R = T_th[:3, :3]
-        Xp[rows] = X[rows] @ R.T + T_th[:3, 3]
-        R_obs[rows] = R
+    host_maps = np.zeros((len(pairs), POSE_AFFINE, POSE_AFFINE))
+    gain = np.exp(affine[:, 0][None, :] - affine[:, 0][:, None])  # (host, target): exp(a_t - a_h)
+    for n, (hh, tt, rows) in enumerate(pairs):
+        T_th = T_inv[tt] @ T_world[hh]  # one rigid motion per (host, target) pair
+        R, tr = T_th[:3, :3], T_th[:3, 3]
+        Rx[rows] = x[rows] @ R.T
+        Xp[rows] = Rx[rows] / d[rows] + tr
         z = Xp[rows, :, 2]
         inv_z = 1.0 / np.where(z > 1e-6, z, 1.0)
         u = (fx * Xp[rows, :, 0] * inv_z + cx).astype(np.float32)
         v = (fy * Xp[rows, :, 1] * inv_z + cy).astype(np.float32)
-        sampled[rows] = cv2.remap(images[t[rows[0]]], u, v, cv2.INTER_LINEAR,
+        sampled[rows] = cv2.remap(images[tt], u, v, cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_CONSTANT, borderValue=(np.nan, np.nan, np.nan))
+        # The host's pose enters as T_t_h exp(delta_h) = exp(Ad(T_t_h) delta_h) T_t_h, against
+        # exp(-delta_t) T_t_h for the target's: J_host = -J_target Ad(T_t_h); its (a, b) columns
+        # are the target's times -1 and -exp(a_t - a_h).
+        host_maps[n, :3, :3] = -R
+        host_maps[n, 3:6, :3] = -_hat(tr) @ R
+        host_maps[n, 3:6, 3:6] = -R
+        host_maps[n, 6, 6] = -1.0
+        host_maps[n, 7, 7] = -gain[hh, tt]
     z = Xp[..., 2]
     front = z > 1e-6
     inv_z = 1.0 / np.where(front, z, 1.0)
     I_t, gx, gy = sampled[..., 0], sampled[..., 1], sampled[..., 2]
     in_view = front & np.isfinite(I_t) & np.isfinite(gx) & np.isfinite(gy)
     if min_scale > 0:
-        in_view &= X[..., 2] >= min_scale * z
+        in_view &= x[..., 2] / d[..., 0] >= min_scale * z
     a_h, b_h = affine[h, 0][:, None], affine[h, 1][:, None]
     a_t, b_t = affine[t, 0][:, None], affine[t, 1][:, None]
-    gain = np.exp(a_t - a_h)
+    gain_obs = np.exp(a_t - a_h)
     I_h = host_intensity[p]
-    residual = np.where(in_view, I_t - b_t - gain * (I_h - b_h), 0.0)
+    residual = np.where(in_view, I_t - b_t - gain_obs * (I_h - b_h), 0.0)
     weight = huber_weight(residual, huber_delta) * gradient_weight[p] * in_view
     cost = float(np.sum(gradient_weight[p] * huber_cost(residual, huber_delta) * in_view))
-    ev = Evaluation(residual=residual, weight=weight, in_view=in_view, cost=cost)
+    ev = Evaluation(residual=residual, weight=weight, in_view=in_view, cost=cost, pairs=pairs)
     if not jacobians:
         return ev
-    gx = np.where(in_view, gx, 0.0)
-    gy = np.where(in_view, gy, 0.0)
-    g = np.empty(X.shape)  # dr/dX', (M, 8, 3)
-    g[..., 0] = gx * fx * inv_z
-    g[..., 1] = gy * fy * inv_z
-    g[..., 2] = -(g[..., 0] * Xp[..., 0] + g[..., 1] * Xp[..., 1]) * inv_z
-    # R^T g as rows: g_i R_ij summed over i
-    gR = g[..., 0:1] * R_obs[:, None, 0, :] + g[..., 1:2] * R_obs[:, None, 1, :] + g[..., 2:3] * R_obs[:, None, 2, :]
-    J_t = np.empty(g.shape[:2] + (POSE_AFFINE,))
-    J_t[..., :3] = np.cross(g, Xp)
-    J_t[..., 3:6] = -g
-    J_h = np.empty_like(J_t)
-    J_h[..., :3] = np.cross(X, gR)
-    J_h[..., 3:6] = gR
-    da = gain * (I_h - b_h)
-    J_t[..., 6] = -da
-    J_t[..., 7] = -1.0
-    J_h[..., 6] = da
-    J_h[..., 7] = gain
-    J_t[~in_view] = 0.0
-    J_h[~in_view] = 0.0
-    ev.J_host, ev.J_target = J_h, J_t
-    ev.J_depth = np.where(in_view, -(gR * x).sum(axis=-1) / d[..., 0] ** 2, 0.0)
+    # dr/dX' = g, zero out of view so that every Jacobian is
+    g0 = np.where(in_view, gx, 0.0) * (fx * inv_z)
+    g1 = np.where(in_view, gy, 0.0) * (fy * inv_z)
+    X0, X1, X2 = Xp[..., 0], Xp[..., 1], Xp[..., 2]
+    g2 = -(g0 * X0 + g1 * X1) * inv_z
+    J_t = np.empty((M, n_pat, POSE_AFFINE))
+    J_t[..., 0] = g1 * X2 - g2 * X1  # g x X'
+    J_t[..., 1] = g2 * X0 - g0 * X2
+    J_t[..., 2] = g0 * X1 - g1 * X0
+    J_t[..., 3] = -g0
+    J_t[..., 4] = -g1
+    J_t[..., 5] = -g2
+    J_t[..., 6] = -gain_obs * (I_h - b_h) * in_view
+    J_t[..., 7] = -1.0 * in_view
+    ev.J_target, ev.host_maps = J_t, host_maps
+    # dr/dd = g . dX'/dd = -g . R x~ / d^2
+    ev.J_depth = -(g0 * Rx[..., 0] + g1 * Rx[..., 1] + g2 * Rx[..., 2]) / d[..., 0] ** 2
     return ev
+
+
+def _hat(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])

@@ -46,35 +46,53 @@ class NormalEquations:
 
 
 def photometric_equations(ev: Evaluation, obs: Observations, slots: int, num_points: int) -> NormalEquations:
-    """``J^T W J`` and ``J^T W r`` of the photometric residuals (Jacobians from ``ev``)."""
+    """``J^T W J`` and ``J^T W r`` of the photometric residuals (Jacobians from ``ev``).
+
+    Per (host, target) pair only the 8x8 block ``H_tt = J_t^T W J_t`` of the target's parameters
+    is summed; the host's blocks follow from the pair's host map ``M`` (``J_h = J_t M``, see
+    :class:`vo.mapping.photometric.Evaluation`): ``H_ht = M^T H_tt``, ``H_hh = M^T H_tt M``, so the
+    host's Jacobians are never formed."""
     C = BLOCK * slots
     ne = NormalEquations(np.zeros((C, C)), np.zeros(C), np.zeros((C, num_points)), np.zeros(num_points),
                          np.zeros(num_points))
-    if ev.J_host is None or not len(obs.point):
+    if ev.J_target is None or not len(obs.point):
         return ne
-    W, r = ev.weight, ev.residual
-    Jc = np.concatenate([ev.J_host, ev.J_target], axis=-1)  # (M, 8, 16)
+    W, r, Jt, Jd = ev.weight, ev.residual, ev.J_target, ev.J_depth
+    n = len(ev.pairs)
+    hosts = np.array([h for h, _, _ in ev.pairs])
+    targets = np.array([t for _, t, _ in ev.pairs])
+    H_tt = np.empty((n, POSE_AFFINE, POSE_AFFINE))
+    b_t = np.empty((n, POSE_AFFINE))
+    WJd = W * Jd
+    c_t = np.einsum("mk,mkj->mj", WJd, Jt)  # (M, 8) coupling of the inverse depth with the target
+    c_h = np.empty_like(c_t)
+    for k, ((_, _, rows), host_map) in enumerate(zip(ev.pairs, ev.host_maps, strict=True)):
+        J = Jt[rows].reshape(-1, POSE_AFFINE)
+        JW = J.T * W[rows].reshape(-1)
+        H_tt[k] = JW @ J
+        b_t[k] = JW @ r[rows].reshape(-1)
+        c_h[rows] = c_t[rows] @ host_map
+    M_ = ev.host_maps
+    H_ht = np.einsum("nji,njk->nik", M_, H_tt)  # M^T H_tt
+    H_hh = H_ht @ M_
+    blocks = ne.Hcc.reshape(slots, BLOCK, slots, BLOCK)
+    pa = slice(0, POSE_AFFINE)
+    np.add.at(blocks, (hosts, pa, hosts, pa), H_hh)
+    np.add.at(blocks, (hosts, pa, targets, pa), H_ht)
+    np.add.at(blocks, (targets, pa, hosts, pa), np.swapaxes(H_ht, 1, 2))
+    np.add.at(blocks, (targets, pa, targets, pa), H_tt)
+    rhs = ne.bc.reshape(slots, BLOCK)
+    np.add.at(rhs, (hosts, pa), np.einsum("nji,nj->ni", M_, b_t))
+    np.add.at(rhs, (targets, pa), b_t)
     cols = np.arange(POSE_AFFINE)
-    pair = obs.host * slots + obs.target
-    for key in np.unique(pair):
-        rows = np.flatnonzero(pair == key)
-        h, t = divmod(int(key), slots)
-        idx = np.concatenate([BLOCK * h + cols, BLOCK * t + cols])
-        J = Jc[rows].reshape(-1, 2 * POSE_AFFINE)
-        w = W[rows].reshape(-1)
-        JW = J.T * w
-        ne.Hcc[np.ix_(idx, idx)] += JW @ J
-        ne.bc[idx] += JW @ r[rows].reshape(-1)
-    Jd = ev.J_depth
-    coupling = (Jc * (W * Jd)[..., None]).sum(axis=1)  # (M, 16)
     P = num_points
     rows_host = (BLOCK * obs.host)[:, None] + cols[None, :]
     rows_target = (BLOCK * obs.target)[:, None] + cols[None, :]
     flat = np.concatenate([(rows_host * P + obs.point[:, None]).ravel(), (rows_target * P + obs.point[:, None]).ravel()])
-    values = np.concatenate([coupling[:, :POSE_AFFINE].ravel(), coupling[:, POSE_AFFINE:].ravel()])
+    values = np.concatenate([c_h.ravel(), c_t.ravel()])
     ne.Hcp += np.bincount(flat, weights=values, minlength=C * P).reshape(C, P)
-    ne.Hpp += np.bincount(obs.point, weights=np.sum(W * Jd * Jd, axis=1), minlength=P)
-    ne.bp += np.bincount(obs.point, weights=np.sum(W * Jd * r, axis=1), minlength=P)
+    ne.Hpp += np.bincount(obs.point, weights=np.sum(WJd * Jd, axis=1), minlength=P)
+    ne.bp += np.bincount(obs.point, weights=np.sum(WJd * r, axis=1), minlength=P)
     return ne
 
 

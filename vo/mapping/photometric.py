@@ -45,38 +45,52 @@ class Observations:
     point: np.ndarray
     host: np.ndarray
     target: np.ndarray
-    _pairs: list[tuple[int, int, np.ndarray | slice]] | None = field(default=None, repr=False, compare=False)
+    _groups: dict[str, list] = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
     def all_pairs(cls, host_of_point: np.ndarray, active: np.ndarray, slots: int) -> Observations:
-        """Each active point in every keyframe of the window but its host, grouped by (host, target)."""
+        """Each active point in every keyframe of the window but its host, grouped by target,
+        then host."""
         points = np.flatnonzero(active)
         p = np.tile(points, slots)
         t = np.repeat(np.arange(slots), len(points))
         keep = host_of_point[p] != t
         p, t = p[keep], t[keep]
         h = host_of_point[p]
-        order = np.argsort(h * slots + t, kind="stable")
+        order = np.argsort(t * slots + h, kind="stable")
         return cls(point=p[order], host=h[order], target=t[order])
 
     def pairs(self) -> list[tuple[int, int, np.ndarray | slice]]:
-        """``(host, target, rows)`` of each (host, target) pair; ``rows`` is a slice where the
-        pair's observations are contiguous (as :meth:`all_pairs` makes them); computed once."""
-        if self._pairs is not None:
-            return self._pairs
-        if not len(self.point):
-            self._pairs = []
-            return self._pairs
-        key = self.host * (int(max(self.host.max(), self.target.max())) + 1) + self.target
-        order = np.argsort(key, kind="stable")
-        bounds = np.flatnonzero(np.diff(key[order])) + 1
-        out: list[tuple[int, int, np.ndarray | slice]] = []
-        for rows in np.split(order, bounds):
-            contiguous = rows[-1] - rows[0] + 1 == len(rows) and np.all(np.diff(rows) == 1)
-            out.append((int(self.host[rows[0]]), int(self.target[rows[0]]),
-                        slice(int(rows[0]), int(rows[-1]) + 1) if contiguous else rows))
-        self._pairs = out
-        return out
+        """``(host, target, rows)`` of each (host, target) pair (computed once)."""
+        if "pairs" not in self._groups:
+            slots = int(max(self.host.max(), self.target.max())) + 1 if len(self.point) else 1
+            self._groups["pairs"] = [(int(self.host[_first(rows)]), int(self.target[_first(rows)]), rows)
+                                     for rows in _group(self.target * slots + self.host)]
+        return self._groups["pairs"]
+
+    def targets(self) -> list[tuple[int, np.ndarray | slice]]:
+        """``(target, rows)`` of each keyframe the points are seen in (computed once)."""
+        if "targets" not in self._groups:
+            self._groups["targets"] = [(int(self.target[_first(rows)]), rows) for rows in _group(self.target)]
+        return self._groups["targets"]
+
+
+def _group(key: np.ndarray) -> list[np.ndarray | slice]:
+    """Rows of each value of ``key``, in increasing order of the value: a slice where they are
+    contiguous (as :meth:`Observations.all_pairs` makes them), else an index array."""
+    if not len(key):
+        return []
+    order = np.argsort(key, kind="stable")
+    bounds = np.flatnonzero(np.diff(key[order])) + 1
+    out: list[np.ndarray | slice] = []
+    for rows in np.split(order, bounds):
+        contiguous = bool(np.all(np.diff(rows) == 1))
+        out.append(slice(int(rows[0]), int(rows[-1]) + 1) if contiguous else rows)
+    return out
+
+
+def _first(rows: np.ndarray | slice) -> int:
+    return int(rows.start) if isinstance(rows, slice) else int(rows[0])
 
 
 @dataclass
@@ -157,22 +171,14 @@ def evaluate(
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     x = rays[p]  # (M, 8, 3)
     d = inv_depth[p][:, None, None]
-    Rx = np.empty_like(x)  # R x~: the ray turned into the target, for the inverse-depth column
-    Xp = np.empty_like(x)
-    sampled = np.empty((M, n_pat, 3), np.float32)
-    host_maps = np.zeros((len(pairs), POSE_AFFINE, POSE_AFFINE))
     gain = np.exp(affine[:, 0][None, :] - affine[:, 0][:, None])  # (host, target): exp(a_t - a_h)
+    R_obs = np.empty((M, 3, 3))
+    t_obs = np.empty((M, 1, 3))
+    host_maps = np.zeros((len(pairs), POSE_AFFINE, POSE_AFFINE))
     for n, (hh, tt, rows) in enumerate(pairs):
         T_th = T_inv[tt] @ T_world[hh]  # one rigid motion per (host, target) pair
         R, tr = T_th[:3, :3], T_th[:3, 3]
-        Rx[rows] = x[rows] @ R.T
-        Xp[rows] = Rx[rows] / d[rows] + tr
-        z = Xp[rows, :, 2]
-        inv_z = 1.0 / np.where(z > 1e-6, z, 1.0)
-        u = (fx * Xp[rows, :, 0] * inv_z + cx).astype(np.float32)
-        v = (fy * Xp[rows, :, 1] * inv_z + cy).astype(np.float32)
-        sampled[rows] = cv2.remap(images[tt], u, v, cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(np.nan, np.nan, np.nan))
+        R_obs[rows], t_obs[rows, 0] = R, tr
         # The host's pose enters as T_t_h exp(delta_h) = exp(Ad(T_t_h) delta_h) T_t_h, against
         # exp(-delta_t) T_t_h for the target's: J_host = -J_target Ad(T_t_h); its (a, b) columns
         # are the target's times -1 and -exp(a_t - a_h).
@@ -181,9 +187,17 @@ def evaluate(
         host_maps[n, 3:6, 3:6] = -R
         host_maps[n, 6, 6] = -1.0
         host_maps[n, 7, 7] = -gain[hh, tt]
+    Rx = np.matmul(x, np.swapaxes(R_obs, 1, 2))  # R x~: the ray turned into the target
+    Xp = Rx / d + t_obs
     z = Xp[..., 2]
     front = z > 1e-6
     inv_z = 1.0 / np.where(front, z, 1.0)
+    u = (fx * Xp[..., 0] * inv_z + cx).astype(np.float32)
+    v = (fy * Xp[..., 1] * inv_z + cy).astype(np.float32)
+    sampled = np.empty((M, n_pat, 3), np.float32)
+    for tt, rows in obs.targets():
+        sampled[rows] = cv2.remap(images[tt], u[rows], v[rows], cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(np.nan, np.nan, np.nan))
     I_t, gx, gy = sampled[..., 0], sampled[..., 1], sampled[..., 2]
     in_view = front & np.isfinite(I_t) & np.isfinite(gx) & np.isfinite(gy)
     if min_scale > 0:
@@ -198,7 +212,7 @@ def evaluate(
     ev = Evaluation(residual=residual, weight=weight, in_view=in_view, cost=cost, pairs=pairs)
     if not jacobians:
         return ev
-    # dr/dX' = g, zero out of view so that every Jacobian is
+    # dr/dX' = g, zero out of view, and with it every Jacobian built from it
     g0 = np.where(in_view, gx, 0.0) * (fx * inv_z)
     g1 = np.where(in_view, gy, 0.0) * (fy * inv_z)
     X0, X1, X2 = Xp[..., 0], Xp[..., 1], Xp[..., 2]

@@ -80,7 +80,7 @@ def test_jacobians_match_finite_differences() -> None:
                         images, K_416, 1e9, jacobians=jacobians)
 
     base = run(T, affine, arrays["inv_depth"], jacobians=True)
-    eps = 1e-3  # image coordinates are float32: a smaller step drowns in their rounding
+    eps = 1e-3  # small against a pixel, large against rounding
     for slot in (0, 1):
         for k in range(8):
             Tp, Tm, ap, am = T.copy(), T.copy(), affine.copy(), affine.copy()

@@ -94,6 +94,9 @@ class OnnxDepthSource:
         options.log_severity_level = 3
         # Subnormal activations take the CPU's slow path; flushing them is ~10 % faster at 416x128.
         options.add_session_config_entry("session.set_denormal_as_zero", "1")
+        # Idle intra-op threads would otherwise spin after every frame's prediction, on the cores
+        # the tracking and the bundle adjustment need next.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types for unreadable models

@@ -25,8 +25,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
+
+from vo.mapping import kernels
 
 #: Columns of a keyframe's block in the Jacobians: pose (omega, v), then a, b.
 POSE_AFFINE = 8
@@ -68,11 +69,14 @@ class Observations:
                                      for rows in _group(self.target * slots + self.host)]
         return self._groups["pairs"]
 
-    def targets(self) -> list[tuple[int, np.ndarray | slice]]:
-        """``(target, rows)`` of each keyframe the points are seen in (computed once)."""
-        if "targets" not in self._groups:
-            self._groups["targets"] = [(int(self.target[_first(rows)]), rows) for rows in _group(self.target)]
-        return self._groups["targets"]
+    def pair_index(self) -> np.ndarray:
+        """(M,) the position of each observation's pair in :meth:`pairs` (computed once)."""
+        if "index" not in self._groups:
+            index = np.empty(len(self.point), np.int64)
+            for n, (_, _, rows) in enumerate(self.pairs()):
+                index[rows] = n
+            self._groups["index"] = index
+        return self._groups["index"]
 
 
 def _group(key: np.ndarray) -> list[np.ndarray | slice]:
@@ -138,14 +142,15 @@ def evaluate(
     gradient_weight: np.ndarray,
     T_world: np.ndarray,
     affine: np.ndarray,
-    images: list[np.ndarray],
+    images: list[np.ndarray] | np.ndarray,
     K: np.ndarray,
     huber_delta: float,
     *,
     jacobians: bool,
     min_scale: float = 0.0,
 ) -> Evaluation:
-    """Residuals of every observation (module docstring), optionally with Jacobians.
+    """Residuals of every observation (module docstring), optionally with Jacobians (the loops
+    run compiled: :func:`vo.mapping.kernels.photometric_terms`).
 
     Args:
         obs: the (point, host, target) triples.
@@ -155,7 +160,9 @@ def evaluate(
         gradient_weight: (P, 8) DSO's gradient weights.
         T_world: (S, 4, 4) ``T_world_cam`` of each window slot.
         affine: (S, 2) ``(a, b)`` of each slot.
-        images: per slot an (H, W, 3) float32 stack of intensity, gx, gy.
+        images: per slot an (H, W, 3) float32 stack of intensity, gx, gy (a list, or one
+            (S, H, W, 3) array); sampled bilinearly, out of view where the 2x2 footprint leaves
+            the image.
         K: 3x3 intrinsics.
         huber_delta: Huber threshold (intensity levels).
         jacobians: also compute the Jacobians.
@@ -164,73 +171,40 @@ def evaluate(
             than the host's pattern there, so the residual is biased (seen looking back along a
             forward drive), not noisy.
     """
-    p, h, t = obs.point, obs.host, obs.target
+    p = obs.point
     M, n_pat = len(p), rays.shape[1]
     pairs = obs.pairs()
     T_inv = np.linalg.inv(T_world)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    x = rays[p]  # (M, 8, 3)
-    d = inv_depth[p][:, None, None]
     gain = np.exp(affine[:, 0][None, :] - affine[:, 0][:, None])  # (host, target): exp(a_t - a_h)
-    R_obs = np.empty((M, 3, 3))
-    t_obs = np.empty((M, 1, 3))
+    hosts = np.array([hh for hh, _, _ in pairs], np.int64)
+    targets = np.array([tt for _, tt, _ in pairs], np.int64)
+    T_th = T_inv[targets] @ T_world[hosts]  # one rigid motion per (host, target) pair
+    R_pair, t_pair = np.ascontiguousarray(T_th[:, :3, :3]), np.ascontiguousarray(T_th[:, :3, 3])
+    # The host's pose enters as T_t_h exp(delta_h) = exp(Ad(T_t_h) delta_h) T_t_h, against
+    # exp(-delta_t) T_t_h for the target's: J_host = -J_target Ad(T_t_h); its (a, b) columns
+    # are the target's times -1 and -exp(a_t - a_h).
+    t_hat = np.zeros((len(pairs), 3, 3))
+    t_hat[:, 0, 1], t_hat[:, 0, 2], t_hat[:, 1, 2] = -t_pair[:, 2], t_pair[:, 1], -t_pair[:, 0]
+    t_hat -= np.swapaxes(t_hat, 1, 2)
     host_maps = np.zeros((len(pairs), POSE_AFFINE, POSE_AFFINE))
-    for n, (hh, tt, rows) in enumerate(pairs):
-        T_th = T_inv[tt] @ T_world[hh]  # one rigid motion per (host, target) pair
-        R, tr = T_th[:3, :3], T_th[:3, 3]
-        R_obs[rows], t_obs[rows, 0] = R, tr
-        # The host's pose enters as T_t_h exp(delta_h) = exp(Ad(T_t_h) delta_h) T_t_h, against
-        # exp(-delta_t) T_t_h for the target's: J_host = -J_target Ad(T_t_h); its (a, b) columns
-        # are the target's times -1 and -exp(a_t - a_h).
-        host_maps[n, :3, :3] = -R
-        host_maps[n, 3:6, :3] = -_hat(tr) @ R
-        host_maps[n, 3:6, 3:6] = -R
-        host_maps[n, 6, 6] = -1.0
-        host_maps[n, 7, 7] = -gain[hh, tt]
-    Rx = np.matmul(x, np.swapaxes(R_obs, 1, 2))  # R x~: the ray turned into the target
-    Xp = Rx / d + t_obs
-    z = Xp[..., 2]
-    front = z > 1e-6
-    inv_z = 1.0 / np.where(front, z, 1.0)
-    u = (fx * Xp[..., 0] * inv_z + cx).astype(np.float32)
-    v = (fy * Xp[..., 1] * inv_z + cy).astype(np.float32)
-    sampled = np.empty((M, n_pat, 3), np.float32)
-    for tt, rows in obs.targets():
-        sampled[rows] = cv2.remap(images[tt], u[rows], v[rows], cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(np.nan, np.nan, np.nan))
-    I_t, gx, gy = sampled[..., 0], sampled[..., 1], sampled[..., 2]
-    in_view = front & np.isfinite(I_t) & np.isfinite(gx) & np.isfinite(gy)
-    if min_scale > 0:
-        in_view &= x[..., 2] / d[..., 0] >= min_scale * z
-    a_h, b_h = affine[h, 0][:, None], affine[h, 1][:, None]
-    a_t, b_t = affine[t, 0][:, None], affine[t, 1][:, None]
-    gain_obs = np.exp(a_t - a_h)
-    I_h = host_intensity[p]
-    residual = np.where(in_view, I_t - b_t - gain_obs * (I_h - b_h), 0.0)
-    weight = huber_weight(residual, huber_delta) * gradient_weight[p] * in_view
-    cost = float(np.sum(gradient_weight[p] * huber_cost(residual, huber_delta) * in_view))
+    host_maps[:, :3, :3] = -R_pair
+    host_maps[:, 3:6, :3] = -t_hat @ R_pair
+    host_maps[:, 3:6, 3:6] = -R_pair
+    host_maps[:, 6, 6] = -1.0
+    host_maps[:, 7, 7] = -gain[hosts, targets]
+    residual = np.empty((M, n_pat))
+    weight = np.empty((M, n_pat))
+    in_view = np.empty((M, n_pat), bool)
+    J_t = np.empty((M if jacobians else 0, n_pat, POSE_AFFINE))
+    J_d = np.empty((M if jacobians else 0, n_pat))
+    stack = images if isinstance(images, np.ndarray) else np.stack(images)
+    cost = kernels.photometric_terms(
+        p, obs.host, obs.target, obs.pair_index(), R_pair, t_pair, np.ascontiguousarray(rays, dtype=np.float64),
+        np.ascontiguousarray(inv_depth, dtype=np.float64), np.ascontiguousarray(host_intensity, dtype=np.float64),
+        np.ascontiguousarray(gradient_weight, dtype=np.float64), np.ascontiguousarray(affine, dtype=np.float64),
+        np.ascontiguousarray(stack, dtype=np.float32), np.asarray(K, dtype=np.float64), float(huber_delta),
+        float(min_scale), jacobians, residual, weight, in_view, J_t, J_d)
     ev = Evaluation(residual=residual, weight=weight, in_view=in_view, cost=cost, pairs=pairs)
-    if not jacobians:
-        return ev
-    # dr/dX' = g, zero out of view, and with it every Jacobian built from it
-    g0 = np.where(in_view, gx, 0.0) * (fx * inv_z)
-    g1 = np.where(in_view, gy, 0.0) * (fy * inv_z)
-    X0, X1, X2 = Xp[..., 0], Xp[..., 1], Xp[..., 2]
-    g2 = -(g0 * X0 + g1 * X1) * inv_z
-    J_t = np.empty((M, n_pat, POSE_AFFINE))
-    J_t[..., 0] = g1 * X2 - g2 * X1  # g x X'
-    J_t[..., 1] = g2 * X0 - g0 * X2
-    J_t[..., 2] = g0 * X1 - g1 * X0
-    J_t[..., 3] = -g0
-    J_t[..., 4] = -g1
-    J_t[..., 5] = -g2
-    J_t[..., 6] = -gain_obs * (I_h - b_h) * in_view
-    J_t[..., 7] = -1.0 * in_view
-    ev.J_target, ev.host_maps = J_t, host_maps
-    # dr/dd = g . dX'/dd = -g . R x~ / d^2
-    ev.J_depth = -(g0 * Rx[..., 0] + g1 * Rx[..., 1] + g2 * Rx[..., 2]) / d[..., 0] ** 2
+    if jacobians:
+        ev.J_target, ev.J_depth, ev.host_maps = J_t, J_d, host_maps
     return ev
-
-
-def _hat(w: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vo.mapping import kernels
 from vo.mapping.photometric import POSE_AFFINE, Evaluation, Observations
 
 #: Size of a keyframe's block: pose 6, affine 2, prior scale 1.
@@ -51,27 +52,20 @@ def photometric_equations(ev: Evaluation, obs: Observations, slots: int, num_poi
     Per (host, target) pair only the 8x8 block ``H_tt = J_t^T W J_t`` of the target's parameters
     is summed; the host's blocks follow from the pair's host map ``M`` (``J_h = J_t M``, see
     :class:`vo.mapping.photometric.Evaluation`): ``H_ht = M^T H_tt``, ``H_hh = M^T H_tt M``, so the
-    host's Jacobians are never formed."""
+    host's Jacobians are never formed (the sums over residuals run compiled:
+    :func:`vo.mapping.kernels.photometric_sums`)."""
     C = BLOCK * slots
     ne = NormalEquations(np.zeros((C, C)), np.zeros(C), np.zeros((C, num_points)), np.zeros(num_points),
                          np.zeros(num_points))
     if ev.J_target is None or not len(obs.point):
         return ne
-    W, r, Jt, Jd = ev.weight, ev.residual, ev.J_target, ev.J_depth
     n = len(ev.pairs)
     hosts = np.array([h for h, _, _ in ev.pairs])
     targets = np.array([t for _, t, _ in ev.pairs])
-    H_tt = np.empty((n, POSE_AFFINE, POSE_AFFINE))
-    b_t = np.empty((n, POSE_AFFINE))
-    WJd = W * Jd
-    c_t = np.einsum("mk,mkj->mj", WJd, Jt)  # (M, 8) coupling of the inverse depth with the target
-    c_h = np.empty_like(c_t)
-    for k, ((_, _, rows), host_map) in enumerate(zip(ev.pairs, ev.host_maps, strict=True)):
-        J = Jt[rows].reshape(-1, POSE_AFFINE)
-        JW = J.T * W[rows].reshape(-1)
-        H_tt[k] = JW @ J
-        b_t[k] = JW @ r[rows].reshape(-1)
-        c_h[rows] = c_t[rows] @ host_map
+    H_tt = np.zeros((n, POSE_AFFINE, POSE_AFFINE))
+    b_t = np.zeros((n, POSE_AFFINE))
+    kernels.photometric_sums(obs.point, obs.host, obs.target, obs.pair_index(), ev.host_maps, ev.weight, ev.residual,
+                             ev.J_target, ev.J_depth, H_tt, b_t, ne.Hcp, ne.Hpp, ne.bp)
     M_ = ev.host_maps
     H_ht = np.einsum("nji,njk->nik", M_, H_tt)  # M^T H_tt
     H_hh = H_ht @ M_
@@ -84,15 +78,6 @@ def photometric_equations(ev: Evaluation, obs: Observations, slots: int, num_poi
     rhs = ne.bc.reshape(slots, BLOCK)
     np.add.at(rhs, (hosts, pa), np.einsum("nji,nj->ni", M_, b_t))
     np.add.at(rhs, (targets, pa), b_t)
-    cols = np.arange(POSE_AFFINE)
-    P = num_points
-    rows_host = (BLOCK * obs.host)[:, None] + cols[None, :]
-    rows_target = (BLOCK * obs.target)[:, None] + cols[None, :]
-    flat = np.concatenate([(rows_host * P + obs.point[:, None]).ravel(), (rows_target * P + obs.point[:, None]).ravel()])
-    values = np.concatenate([c_h.ravel(), c_t.ravel()])
-    ne.Hcp += np.bincount(flat, weights=values, minlength=C * P).reshape(C, P)
-    ne.Hpp += np.bincount(obs.point, weights=np.sum(WJd * Jd, axis=1), minlength=P)
-    ne.bp += np.bincount(obs.point, weights=np.sum(WJd * r, axis=1), minlength=P)
     return ne
 
 
@@ -158,13 +143,19 @@ def _damped(ne: NormalEquations, free: np.ndarray, lam: float) -> tuple[np.ndarr
 
 def solve_schur(ne: NormalEquations, free: np.ndarray, lam: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """The (damped) Gauss-Newton step ``(dx_c, dx_p)`` by eliminating the points (module
-    docstring); ``dx_c`` has zeros at the fixed variables."""
-    Hcc, Hcp, Hpp = _damped(ne, free, lam)
-    inv = 1.0 / Hpp
+    docstring); ``dx_c`` has zeros at the fixed variables. Points without residuals or prior
+    (dropped ones) have zero rows and do not move; they are left out of the products."""
+    Hcc = ne.Hcc[np.ix_(free, free)]
+    Hcc = Hcc + np.diag(lam * np.diag(Hcc) + 1e-9 * (1.0 + np.abs(np.diag(Hcc))))
+    live = np.flatnonzero(ne.Hpp > 0)
+    Hcp = ne.Hcp[np.ix_(free, live)]
+    inv = 1.0 / (ne.Hpp[live] * (1.0 + lam))
     S = Hcc - (Hcp * inv) @ Hcp.T
-    rhs = -ne.bc[free] + Hcp @ (inv * ne.bp)
+    bp = ne.bp[live]
+    rhs = -ne.bc[free] + Hcp @ (inv * bp)
     dc_free = np.linalg.solve(S, rhs)
-    dp = inv * (-ne.bp - Hcp.T @ dc_free)
+    dp = np.zeros(len(ne.Hpp))
+    dp[live] = inv * (-bp - Hcp.T @ dc_free)
     dc = np.zeros(len(free))
     dc[free] = dc_free
     return dc, dp

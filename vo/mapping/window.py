@@ -242,7 +242,7 @@ class LocalMapper:
         obs = Observations.all_pairs(arrays["host"], leaving, n)
         T, affine, scale = self._state()
         ev = evaluate(obs, arrays["rays"], arrays["inv_depth"], arrays["intensity"], arrays["gradient_weight"], T,
-                      affine, [k.images for k in self.keyframes], self.K, self.config.huber_delta, jacobians=True,
+                      affine, arrays["images"], self.K, self.config.huber_delta, jacobians=True,
                       min_scale=self.config.min_scale)
         ne = photometric_equations(ev, obs, n, len(leaving))
         add_depth_prior(ne, arrays["host"], arrays["inv_depth"], arrays["prior"], scale, arrays["prior_weight"], leaving)
@@ -267,6 +267,7 @@ class LocalMapper:
             "gradient_weight": np.concatenate([k.gradient_weight for k in kfs]),
             "active": np.concatenate([k.active for k in kfs]),
             "prior_weight": self.prior_weight * np.concatenate([k.confidence for k in kfs]),
+            "images": np.stack([k.images for k in kfs]),
         }
 
     def _pattern_rays(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -295,7 +296,7 @@ class LocalMapper:
     def _evaluate(self, arrays: dict[str, np.ndarray], obs: Observations, T: np.ndarray, affine: np.ndarray,
                   scale: np.ndarray, inv_depth: np.ndarray, *, jacobians: bool) -> tuple[Evaluation, float]:
         ev = evaluate(obs, arrays["rays"], inv_depth, arrays["intensity"], arrays["gradient_weight"], T, affine,
-                      [k.images for k in self.keyframes], self.K, self.config.huber_delta, jacobians=jacobians,
+                      arrays["images"], self.K, self.config.huber_delta, jacobians=jacobians,
                       min_scale=self.config.min_scale)
         sw = np.sqrt(arrays["prior_weight"])
         r = np.where(arrays["active"], sw * (inv_depth / arrays["prior"] - scale[arrays["host"]]), 0.0)

@@ -122,12 +122,6 @@ class Evaluation:
         return J
 
 
-def huber_weight(residual: np.ndarray, delta: float) -> np.ndarray:
-    """IRLS weight of the Huber norm: 1 inside ``delta``, ``delta / |r|`` beyond."""
-    a = np.abs(residual)
-    return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-12)).astype(np.float32)
-
-
 def huber_cost(residual: np.ndarray, delta: float) -> np.ndarray:
     """The Huber norm: ``r^2 / 2`` inside ``delta``, ``delta (|r| - delta / 2)`` beyond."""
     a = np.abs(residual)

@@ -71,6 +71,7 @@ class LongRun:
     graph_fallbacks: int | None = None
     failure: str | None = None
     rss_source: str = "wait4"  # "VmHWM" when vo-run recorded its own peak
+    overrides: str = ""  # the key=value overrides the run was given (empty: the default config)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -116,7 +117,7 @@ def run_one(seq: str, depth: str, root: Path, out: Path, threads: int, extra: li
     code = os.waitstatus_to_exitcode(status)
     gt = read_kitti(root / "poses" / f"{seq}.txt")
     result = LongRun(seq=seq, depth=depth, frames=len(gt), path_m=gt.path_length(), exit_code=code, wall_s=wall,
-                     peak_rss_mb=usage.ru_maxrss / 1024)
+                     peak_rss_mb=usage.ru_maxrss / 1024, overrides=" ".join(extra))
     info_path = run_dir / "run.json"
     if not info_path.is_file():
         tail = log_path.read_text(errors="replace").strip().splitlines()[-1:] or ["no output"]
@@ -212,7 +213,8 @@ def write_table(results: dict[str, LongRun], path: Path, elapsed_note: str) -> N
         "Written by `python tools/bench_long.py` (the command, its protocol and its targets are in its",
         "docstring). Each world is a synthetic street rendered by `vo-synth --poses` along the official",
         "ground-truth trajectory (all frames, 416x128, colour camera 2); `vo-run` with its default",
-        "config tracks it with each depth source. t_err / r_err: KITTI devkit (segments 100..800 m,",
+        "config (and a run's `key=value` overrides, last column) tracks it with each depth source.",
+        "t_err / r_err: KITTI devkit (segments 100..800 m,",
         "every 10 frames) after Sim(3) alignment and without alignment; ATE: evo APE RMSE after SE(3)",
         "and Sim(3). Peak RSS: the vo-run process's (`peak_rss_mb` in its run.json, VmHWM). Failed frames: DVO did not converge, the",
         "pose is the motion model's. Graph fallbacks: online smoother steps re-seeded after a gtsam error.",
@@ -224,15 +226,16 @@ def write_table(results: dict[str, LongRun], path: Path, elapsed_note: str) -> N
         "renders the worlds); those figures are not the run's own. `--redo` measures them again.",
         "",
         "| seq | depth | frames | path m | t_err % sim3 | r_err °/100m sim3 | t_err % none | ATE SE(3) m "
-        "| ATE Sim(3) m | frames/s | peak RSS MB | failed frames | graph fallbacks | exit | failure |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| ATE Sim(3) m | frames/s | peak RSS MB | failed frames | graph fallbacks | exit | failure | overrides |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r.seq} | {r.depth} | {r.frames} | {r.path_m:.0f} | {_fmt(r.t_err_sim3, '.2f')} | "
             f"{_fmt(r.r_err_sim3, '.3f')} | {_fmt(r.t_err_none, '.2f')} | {_fmt(r.ate_se3_m, '.2f')} | "
             f"{_fmt(r.ate_sim3_m, '.2f')} | {_fmt(r.fps, '.1f')} | {r.peak_rss_mb:.0f}{'' if r.rss_source == 'VmHWM' else '*'} | "
-            f"{_fmt(r.failed_frames, 'd')} | {_fmt(r.graph_fallbacks, 'd')} | {r.exit_code} | {r.failure or ''} |"
+            f"{_fmt(r.failed_frames, 'd')} | {_fmt(r.graph_fallbacks, 'd')} | {r.exit_code} | {r.failure or ''} | "
+            f"{r.overrides} |"
         )
     lines += ["", "## Targets", ""] + [f"- {t}" for t in targets(results)] + [""]
     path.parent.mkdir(parents=True, exist_ok=True)

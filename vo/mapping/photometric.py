@@ -24,6 +24,7 @@ Perturbations: keyframe poses on the right, ``T_world_k <- T_world_k exp(delta_k
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -46,7 +47,7 @@ class Observations:
     point: np.ndarray
     host: np.ndarray
     target: np.ndarray
-    _groups: dict[str, list] = field(default_factory=dict, repr=False, compare=False)
+    _groups: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)  # pairs, pair index
 
     @classmethod
     def all_pairs(cls, host_of_point: np.ndarray, active: np.ndarray, slots: int) -> Observations:

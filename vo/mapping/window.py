@@ -264,7 +264,7 @@ class LocalMapper:
             "inv_depth": np.concatenate([k.inv_depth for k in kfs]),
             "prior": np.concatenate([k.prior for k in kfs]),
             "intensity": np.concatenate([k.intensity for k in kfs]).astype(np.float64),
-            "gradient_weight": np.concatenate([k.gradient_weight for k in kfs]),
+            "gradient_weight": np.concatenate([k.gradient_weight for k in kfs]).astype(np.float64),
             "active": np.concatenate([k.active for k in kfs]),
             "prior_weight": self.prior_weight * np.concatenate([k.confidence for k in kfs]),
             "images": np.stack([k.images for k in kfs]),

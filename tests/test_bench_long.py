@@ -45,8 +45,9 @@ def test_bench_long_runs_resumes_and_writes_its_table(tmp_path: Path, capsys: py
     assert run["seq"] == "04" and run["depth"] == "gt" and run["exit_code"] == 0 and run["frames"] == 40
     assert run["ate_sim3_m"] < 0.01 * run["path_m"] and run["graph_fallbacks"] == 0
     assert run["rss_source"] == "VmHWM" and 50 < run["peak_rss_mb"] < 4000
+    assert 0.0 <= run["other_cores"] <= (os.cpu_count() or 1)  # the machine's other load is recorded
     table = (tmp_path / "LONG.md").read_text()
-    assert "| 04 | gt | 40 |" in table and "No crash on any run: met" in table
+    assert "| 04 | gt | 40 |" in table and "| other cores |" in table and "No crash on any run: met" in table
     assert bench.main(args) == 0  # resumed: nothing is run again
     assert "0 runs to do, 1 done before" in capsys.readouterr().out
     assert json.loads((tmp_path / "LONG.json").read_text())["runs"] == doc["runs"]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from dvo_scene import K_416, PlaneWorld, forward_trajectory
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from vo.geometry import rotation_angle_deg, se3_exp, se3_inverse
 from vo.mapping import BAConfig, LocalMapper
@@ -144,6 +145,31 @@ def test_the_schur_step_equals_the_dense_step(window) -> None:
     assert not np.any(dc_s[:9]) and np.any(dc_s[9:])  # the anchor keyframe is held
 
 
+def test_the_window_runs_its_products_on_one_blas_thread(window, monkeypatch: pytest.MonkeyPatch) -> None:
+    """OpenBLAS's waiting threads spin against the working one on a busy machine (10x slower
+    beside one other process, docs/mapping.md): the adjustment runs on one BLAS thread and gives
+    the caller's setting back."""
+    import vo.mapping.window as window_module
+
+    def blas_threads() -> int:
+        return max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+
+    seen: list[int] = []
+    real = window_module.solve_schur
+
+    def spy(*args, **kwargs):
+        seen.append(blas_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(window_module, "solve_schur", spy)
+    mapper = _mapper(window, config=BAConfig(points=120, window=6), perturb_pose=1.0)
+    with threadpool_limits(limits=2, user_api="blas"):
+        assert blas_threads() == 2
+        mapper.optimize(2)
+        assert blas_threads() == 2
+    assert seen and set(seen) == {1}
+
+
 def test_perturbed_poses_are_recovered(window) -> None:
     gt = window[0]
     mapper = _mapper(window, config=BAConfig(window=6), perturb_pose=1.0)
@@ -167,6 +193,25 @@ def test_perturbed_depths_are_recovered_by_the_images(window) -> None:
         error = np.abs(k.inv_depth[seen] / true[seen] - 1.0)
         print(f"keyframe {k.index}: {seen.sum()} points, median error {100 * np.median(error):.2f} %")
         assert seen.sum() > 50 and np.median(error) < 0.02
+
+
+def test_free_prior_scales_follow_the_images_unless_held_to_the_unit(window) -> None:
+    """Exact poses held, every keyframe's prior but the anchor's 10 % too near (inverse depth x1.1):
+    with free scales the images (through the anchor's points) take each scale to about 1 / 1.1;
+    ``ba.unit_weight`` holds them at the source's unit instead."""
+    scales = {}
+    for unit_weight in (0.0, 1e12):
+        config = BAConfig(window=6, prior_scale="free", prior_weight_metric=1e3, scale_weight=1e2,
+                          unit_weight=unit_weight)
+        mapper = _mapper(window, config=config)
+        for k in mapper.keyframes[1:]:
+            k.prior = k.prior * 1.1
+            k.inv_depth = k.inv_depth * 1.1
+        mapper.optimize(30, hold_poses=True)
+        scales[unit_weight] = np.array([k.scale for k in mapper.keyframes[1:]])
+        print(f"unit_weight {unit_weight:g}: scales {np.round(scales[unit_weight], 4)}")
+    assert np.all(np.abs(scales[0.0] * 1.1 - 1.0) < 0.02)
+    assert np.all(np.abs(scales[1e12] - 1.0) < 1e-4)
 
 
 def test_the_front_ends_depth_inherits_the_images_correction() -> None:

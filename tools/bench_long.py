@@ -6,8 +6,9 @@ then ``vo-run`` tracks it with each depth source (``gt``, ``stereo``, ``model``)
 own process so that its peak memory is its own. Per sequence and depth source the table gives the
 KITTI devkit's t_err % and r_err deg/100 m (segments 100..800 m, every 10 frames; Sim(3)-aligned
 as the monocular leaderboards report them, and unaligned), ATE after SE(3) and Sim(3), frames/s,
-peak RSS (vo-run's own ``VmHWM``, in run.json), frames DVO could not track, dropped frames, pose-graph fallbacks, and whether the run
-failed.
+peak RSS (vo-run's own ``VmHWM``, in run.json), frames DVO could not track, dropped frames,
+pose-graph fallbacks, the cores other processes kept busy meanwhile (frames/s means little unless
+that is near 0), and whether the run failed.
 
 Resumable: a (sequence, depth) whose result is in ``--out`` is not run again (``--redo`` runs it
 anyway); the table is rewritten after every run, so an interrupted benchmark keeps what it did.
@@ -34,6 +35,9 @@ from tqdm import tqdm
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tools"))
+
+from bench import LoadMeter  # noqa: E402
 
 from vo.cpu_info import describe_cpu  # noqa: E402
 from vo.data.synth.writer import ensure_sequence  # noqa: E402
@@ -72,6 +76,7 @@ class LongRun:
     failure: str | None = None
     rss_source: str = "wait4"  # "VmHWM" when vo-run recorded its own peak
     overrides: str = ""  # the key=value overrides the run was given (empty: the default config)
+    other_cores: float | None = None  # cores other processes kept busy during the run (frames/s is comparable only near 0)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -109,6 +114,7 @@ def run_one(seq: str, depth: str, root: Path, out: Path, threads: int, extra: li
     cmd = [sys.executable, "-c", "from vo.cli.entry_points import run; run()", "--root", str(root), "--seq", seq,
            "--depth", depth, "--out", str(run_dir), "--no-progress", "--threads", str(threads), *extra]
     start = time.perf_counter()
+    meter = LoadMeter()
     log_path = out / f"{seq}_{depth}.log"
     with open(log_path, "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
@@ -117,7 +123,8 @@ def run_one(seq: str, depth: str, root: Path, out: Path, threads: int, extra: li
     code = os.waitstatus_to_exitcode(status)
     gt = read_kitti(root / "poses" / f"{seq}.txt")
     result = LongRun(seq=seq, depth=depth, frames=len(gt), path_m=gt.path_length(), exit_code=code, wall_s=wall,
-                     peak_rss_mb=usage.ru_maxrss / 1024, overrides=" ".join(extra))
+                     peak_rss_mb=usage.ru_maxrss / 1024, overrides=" ".join(extra),
+                     other_cores=meter.result()["other_cores"])
     info_path = run_dir / "run.json"
     if not info_path.is_file():
         tail = log_path.read_text(errors="replace").strip().splitlines()[-1:] or ["no output"]
@@ -218,6 +225,8 @@ def write_table(results: dict[str, LongRun], path: Path, elapsed_note: str) -> N
         "every 10 frames) after Sim(3) alignment and without alignment; ATE: evo APE RMSE after SE(3)",
         "and Sim(3). Peak RSS: the vo-run process's (`peak_rss_mb` in its run.json, VmHWM). Failed frames: DVO did not converge, the",
         "pose is the motion model's. Graph fallbacks: online smoother steps re-seeded after a gtsam error.",
+        "Other cores: how many cores other processes kept busy during the run (`/proc/stat`, the benchmark's",
+        "own CPU time taken out; - where it was not recorded): frames/s is comparable between runs only near 0.",
         "",
         f"Machine: {describe_cpu()}. {elapsed_note}",
         "",
@@ -226,14 +235,15 @@ def write_table(results: dict[str, LongRun], path: Path, elapsed_note: str) -> N
         "renders the worlds); those figures are not the run's own. `--redo` measures them again.",
         "",
         "| seq | depth | frames | path m | t_err % sim3 | r_err °/100m sim3 | t_err % none | ATE SE(3) m "
-        "| ATE Sim(3) m | frames/s | peak RSS MB | failed frames | graph fallbacks | exit | failure | overrides |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| ATE Sim(3) m | frames/s | other cores | peak RSS MB | failed frames | graph fallbacks | exit | failure "
+        "| overrides |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r.seq} | {r.depth} | {r.frames} | {r.path_m:.0f} | {_fmt(r.t_err_sim3, '.2f')} | "
             f"{_fmt(r.r_err_sim3, '.3f')} | {_fmt(r.t_err_none, '.2f')} | {_fmt(r.ate_se3_m, '.2f')} | "
-            f"{_fmt(r.ate_sim3_m, '.2f')} | {_fmt(r.fps, '.1f')} | {r.peak_rss_mb:.0f}{'' if r.rss_source == 'VmHWM' else '*'} | "
+            f"{_fmt(r.ate_sim3_m, '.2f')} | {_fmt(r.fps, '.1f')} | {_fmt(r.other_cores, '.2f')} | {r.peak_rss_mb:.0f}{'' if r.rss_source == 'VmHWM' else '*'} | "
             f"{_fmt(r.failed_frames, 'd')} | {_fmt(r.graph_fallbacks, 'd')} | {r.exit_code} | {r.failure or ''} | "
             f"{r.overrides} |"
         )

@@ -59,12 +59,13 @@ graph:  # pose-graph smoothing (``vo.graph.GraphConfig``).
   batch_max_iterations: 100  # Levenberg-Marquardt iterations of the final :meth:`PoseGraph.optimize`.
   min_eigen_ratio: 1e-06  # smallest eigenvalue of a measurement's information relative to its largest, after scaling rotation and translation to unit mean information each: caps each factor's condition number whatever the depth's unit, so a solve that saw only road or sky cannot make the online system singular.
 ba:  # the local photometric bundle adjustment over the keyframe window (``vo.mapping.BAConfig``; docs/mapping.md).
-  enabled: false  # run it at every new keyframe: refined keyframe poses and depth go to the front end and a relative pose to the graph. Off by default for now: 0.3-0.9 s per keyframe on 2 cores, and a small gain (docs/mapping.md).
+  enabled: false  # run it at every new keyframe: refined keyframe poses and depth go to the front end and a relative pose to the graph. Off by default for now: a small and uneven gain with the shipped model (docs/mapping.md).
   window: 7  # keyframes in the window; the oldest is held fixed (gauge and scale).
   points: 1500  # active points in the whole window (each keyframe hosts points / window).
   prior_weight: 10000.0  # weight of a network's inverse depth as a prior on each point, per unit of relative inverse-depth error squared, in intensity^2 (1e4: a 1 % error costs like a 1.4-level residual).
   prior_weight_metric: 1000000.0  # the same for metric depth (ground truth, stereo), usually better than a few keyframes triangulate (1e3 gave 3x the front end's ATE with exact depth on a synthetic world, 1e6 0.7x).
   scale_weight: 1000000.0  # with prior_scale free: weight of (s_k - s_k-1)^2 between consecutive keyframes' prior scales (intensity^2 per unit^2).
+  unit_weight: 0.0  # with prior_scale free: weight of (s_k - 1)^2 on every keyframe's prior scale but the anchor's, the depth source's own unit (0: none).
   iterations: 6  # Levenberg-Marquardt iterations per new keyframe.
   huber_delta: 9.0  # Huber threshold of a photometric residual, intensity levels (DSO's).
   gradient_c: 50.0  # DSO's gradient weight c^2 / (c^2 + |grad I|^2), intensity levels per pixel.

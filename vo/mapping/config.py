@@ -30,6 +30,10 @@ class BAConfig:
             about a few residuals at the Huber threshold, so the network's frame-to-frame drift
             is followed where the images say so, and a keyframe whose points nothing else sees
             yet keeps its predecessor's scale.
+        unit_weight: with free prior scales, the weight of ``(s_k - 1)^2`` on every keyframe's
+            scale but the anchor's (intensity^2 per unit^2): the depth source's own unit. Without
+            it the window's scale is carried only by the anchor, which each leaving keyframe
+            hands on at its last estimate, so it can wander; 0 adds none.
         iterations: Levenberg-Marquardt iterations per new keyframe.
         huber_delta: Huber threshold of a photometric residual, intensity levels (DSO: 9).
         gradient_c: DSO's gradient weight ``c^2 / (c^2 + |grad I|^2)`` (intensity levels per
@@ -72,6 +76,7 @@ class BAConfig:
     prior_weight: float = 1e4
     prior_weight_metric: float = 1e6
     scale_weight: float = 1e6
+    unit_weight: float = 0.0
     iterations: int = 6
     huber_delta: float = 9.0
     gradient_c: float = 50.0
@@ -95,6 +100,8 @@ class BAConfig:
         if not (self.prior_weight > 0 and self.prior_weight_metric > 0):
             raise ConfigError(f"ba.prior_weight and ba.prior_weight_metric must be positive, got "
                               f"{self.prior_weight}, {self.prior_weight_metric}")
+        if not self.unit_weight >= 0:
+            raise ConfigError(f"ba.unit_weight must be 0 or positive, got {self.unit_weight}")
         if self.iterations < 1:
             raise ConfigError(f"ba.iterations must be at least 1, got {self.iterations}")
         if self.prior_scale not in ("auto", "free", "fixed"):

@@ -101,12 +101,21 @@ def add_depth_prior(ne: NormalEquations, host: np.ndarray, inv_depth: np.ndarray
     return 0.5 * float(np.dot(r, r))
 
 
-def add_scale_chain(ne: NormalEquations, scale: np.ndarray, weight: float) -> float:
+def add_scale_chain(ne: NormalEquations, scale: np.ndarray, weight: float, unit_weight: float = 0.0) -> float:
     """``sqrt(w) (s_k - s_k-1)`` between consecutive keyframes' prior scales: a new keyframe's
     points are seen in no other keyframe yet, so without it its scale and its points' depths
-    could move together at no cost; the images take over as later keyframes see them."""
+    could move together at no cost; the images take over as later keyframes see them. With
+    ``unit_weight`` also ``sqrt(w_u) (s_k - 1)`` on every keyframe but the first (the anchor): the
+    depth source's own unit, so that the window's scale cannot wander off it as keyframes
+    leave."""
     sw = np.sqrt(weight)
     cost = 0.0
+    if unit_weight > 0:
+        for k in range(1, len(scale)):
+            i = BLOCK * k + SCALE
+            ne.Hcc[i, i] += unit_weight
+            ne.bc[i] += unit_weight * (scale[k] - 1.0)
+        cost += 0.5 * unit_weight * float(np.sum((scale[1:] - 1.0) ** 2))
     for k in range(1, len(scale)):
         i, j = BLOCK * k + SCALE, BLOCK * (k - 1) + SCALE
         r = sw * (scale[k] - scale[k - 1])

@@ -22,13 +22,16 @@ graph keeps long-range constraints.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ParamSpec, TypeVar
 
 import cv2
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from vo.dvo import depth_edges
 from vo.geometry import se3_exp, se3_inverse
@@ -54,6 +57,26 @@ logger = logging.getLogger(__name__)
 _AFFINE_PRIOR_WEIGHT = 1.0
 _CORRECTION_SPACINGS = 1.0  # Gaussian of the dense depth correction, in mean point spacings
 _CORRECTION_MAX = 2.0  # a point's refined depth this many times nearer or farther than the pixel it lands on is left out
+
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+_BLAS = ThreadpoolController()
+
+
+def _one_blas_thread(method: Callable[_P, _R]) -> Callable[_P, _R]:
+    """Run ``method`` with BLAS limited to one thread. The window's products are small (63 x 1000
+    at most) and come by the thousand per second: a second BLAS thread buys nothing, and while
+    another process keeps the cores busy OpenBLAS's waiting threads spin against the one working
+    (measured: 0.34 s per keyframe with two threads against 0.036 s with one, beside one other
+    busy process on 2 cores)."""
+
+    @functools.wraps(method)
+    def wrapper(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        with _BLAS.limit(limits=1, user_api="blas"):
+            return method(*args, **kwargs)
+
+    return wrapper
 
 
 @dataclass
@@ -151,6 +174,7 @@ class LocalMapper:
         self._history: list[tuple[float, int, int, int]] = []  # seconds, iterations, points, outliers
         self.marginal: MarginalPrior | None = None
 
+    @_one_blas_thread
     def add_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, T_world_cam: np.ndarray, *,
                      hold_poses: bool = False) -> MapperUpdate:
         """Add a keyframe (its depth in the trajectory's unit, 0 = none), optimise the window
@@ -304,6 +328,7 @@ class LocalMapper:
         cost = ev.cost + 0.5 * float(r @ r) + 0.5 * float(np.sum(scale_a * affine**2))
         if self.free_scale:
             cost += 0.5 * self.config.scale_weight * float(np.sum(np.diff(scale) ** 2))
+            cost += 0.5 * self.config.unit_weight * float(np.sum((scale[1:] - 1.0) ** 2))
         if self.marginal is not None:
             cost += self.marginal.energy(self._indices(), T, affine, scale)
         return ev, cost
@@ -315,7 +340,7 @@ class LocalMapper:
                         arrays["active"])
         add_affine_prior(ne, affine, _AFFINE_PRIOR_WEIGHT)
         if self.free_scale:
-            add_scale_chain(ne, scale, self.config.scale_weight)
+            add_scale_chain(ne, scale, self.config.scale_weight, self.config.unit_weight)
         if self.marginal is not None:
             self.marginal.add_to(ne, self._indices(), T, affine, scale)
         return ne
@@ -329,6 +354,7 @@ class LocalMapper:
         ev, _ = self._evaluate(arrays, obs, T, affine, scale, arrays["inv_depth"], jacobians=True)
         return self._equations(arrays, obs, ev, T, affine, scale, arrays["inv_depth"]), self._free(hold_poses)
 
+    @_one_blas_thread
     def optimize(self, iterations: int | None = None, *, hold_poses: bool = False) -> dict[str, float]:
         """Levenberg-Marquardt over the window; writes the result back into the keyframes.
         ``hold_poses`` keeps every pose as it is (depths, brightness and scales only).

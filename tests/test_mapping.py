@@ -329,10 +329,10 @@ def test_ba_with_exact_depth_stays_close_to_the_front_end(synth_root) -> None:
     print(f"ATE[sim3] front end {ate(front):.4f} m, with BA {ate(mapped):.4f} m; BA {stats}")
     assert stats["keyframes"] == mapped.frames.num_keyframes and stats["seconds_per_iteration"] > 0
     assert not np.allclose(front.raw.T_world_cam, mapped.raw.T_world_cam)  # it did change the poses
-    # Measured: 0.0115 against 0.0099 m here (1.16x; 0.0071 against 0.0097 m on world 23 over 100
-    # frames). The target is 1.1x; this bound catches a broken adjustment (one with a wrong
-    # Jacobian sign drifts to metres).
-    assert ate(mapped) <= 1.5 * ate(front)
+    # The target: no worse than 1.1x. Measured 0.0043 against 0.0042 m here; 0.0056 m
+    # (1.33x) when each relative pose handed to the graph carried all of its window's information
+    # (consecutive windows share their observations; LocalMapper._relative).
+    assert ate(mapped) <= 1.1 * ate(front)
 
 
 def test_the_marginal_prior_is_the_leaving_keyframes_information(window) -> None:

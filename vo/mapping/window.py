@@ -421,7 +421,8 @@ class LocalMapper:
 
     def _relative(self, stats: dict[str, float]) -> tuple[int, int, np.ndarray, np.ndarray] | None:
         """The anchor-to-newest relative pose with the information of the newest pose once the
-        points and the other keyframes are marginalised (for the pose graph)."""
+        points and the other keyframes are marginalised (for the pose graph), divided among the
+        windows that share its observations."""
         if self.config.graph_information_scale <= 0 or len(self.keyframes) < 2 or not stats["iterations"]:
             return None
         arrays, obs, ev, T, affine, scale, inv_depth, free, _ = self._last
@@ -439,7 +440,10 @@ class LocalMapper:
         sigma2 = float(np.sum(w * ev.residual**2) / max(np.sum(w), 1e-12))
         if not (sigma2 > 0 and np.all(np.isfinite(info))):
             return None
-        info = 0.5 * (info + info.T) / sigma2 * self.config.graph_information_scale
+        # Consecutive windows share all but one keyframe, so the same observations reach the graph
+        # in up to (keyframes - 1) of these relative poses: each carries that share of them.
+        share = 1.0 / max(1, len(self.keyframes) - 1)
+        info = 0.5 * (info + info.T) / sigma2 * share * self.config.graph_information_scale
         anchor, newest = self.keyframes[0], self.keyframes[-1]
         return anchor.index, newest.index, se3_inverse(anchor.T_world_cam) @ newest.T_world_cam, info
 

@@ -65,7 +65,7 @@ ba:  # the local photometric bundle adjustment over the keyframe window (``vo.ma
   prior_weight: 10000.0  # weight of a network's inverse depth as a prior on each point, per unit of relative inverse-depth error squared, in intensity^2 (1e4: a 1 % error costs like a 1.4-level residual).
   prior_weight_metric: 1000000.0  # the same for metric depth (ground truth, stereo), usually better than a few keyframes triangulate (1e3 gave 3x the front end's ATE with exact depth on a synthetic world, 1e6 0.7x).
   scale_weight: 1000000.0  # with prior_scale free: weight of (s_k - s_k-1)^2 between consecutive keyframes' prior scales (intensity^2 per unit^2).
-  unit_weight: 0.0  # with prior_scale free: weight of (s_k - 1)^2 on every keyframe's prior scale but the anchor's, the depth source's own unit (0: none).
+  unit_weight: 0.0  # with prior_scale free: weight of (s_k - 1)^2 on every keyframe's prior scale but the anchor's, the depth source's own unit (0: none; free scales with 1e5 measured no better than fixed ones on held-out worlds, docs/mapping.md).
   iterations: 6  # Levenberg-Marquardt iterations per new keyframe.
   huber_delta: 9.0  # Huber threshold of a photometric residual, intensity levels (DSO's).
   gradient_c: 50.0  # DSO's gradient weight c^2 / (c^2 + |grad I|^2), intensity levels per pixel.
@@ -75,7 +75,7 @@ ba:  # the local photometric bundle adjustment over the keyframe window (``vo.ma
   block: 16  # point selection takes the strongest pixel per block x block cell, then halves the cell until the keyframe's share is met.
   prior_scale: fixed  # fixed (every prior at scale 1), free (each keyframe's prior gets its own scale, tied by the overlap and scale_weight) or auto (free for relative-unit depth); free drifted on a synthetic world with the shipped model (ATE 1.06 m against 0.28 m fixed, 0.33 m without bundle adjustment).
   refine_depth: true  # rebuild each new keyframe's dense depth for the front end from the window's refined points projected into it (a smooth correction per 32-pixel cell); relative-unit depth only (correcting exact depth this way gave 1.77x the front end's ATE on a synthetic world).
-  graph_information_scale: 1.0  # factor on the information of the oldest-to-newest relative pose handed to the pose graph; 0 adds none.
+  graph_information_scale: 1.0  # factor on the information of the oldest-to-newest relative pose handed to the pose graph, on top of its share 1 / (keyframes - 1) (consecutive windows share their observations); 0 adds none.
   marginalize: false  # keep what a keyframe leaving the window says about the others as a Schur-complement prior (DSO's marginalisation, no first-estimate Jacobians); false drops it (docs/mapping.md measures both).
   depth_check: false  # search each new keyframe's points along their epipolar lines in the previous keyframe; a point the image clearly contradicts starts at the depth found, its prior weakened (vo/mapping/depth_check.py; relative-unit depth only).
   depth_check_range: 2.0  # the search spans the prior's inverse depth divided and multiplied by this.

@@ -59,7 +59,8 @@ class BAConfig:
             depth only: metric depth is kept as it is (correcting exact depth with points that
             carry the poses' errors gave 1.77x the front end's ATE on a synthetic world).
         graph_information_scale: factor on the information of the relative pose (oldest
-            keyframe of the window to the newest) handed to the pose graph; 0 adds none.
+            keyframe of the window to the newest) handed to the pose graph, on top of its share
+            ``1 / (keyframes - 1)`` (consecutive windows share their observations); 0 adds none.
         marginalize: keep what a keyframe leaving the window says about the others as a
             quadratic prior (:mod:`vo.mapping.marginal`); off: drop it.
         depth_check: search each new keyframe's points along their epipolar lines in the

@@ -111,10 +111,9 @@ def add_scale_chain(ne: NormalEquations, scale: np.ndarray, weight: float, unit_
     sw = np.sqrt(weight)
     cost = 0.0
     if unit_weight > 0:
-        for k in range(1, len(scale)):
-            i = BLOCK * k + SCALE
-            ne.Hcc[i, i] += unit_weight
-            ne.bc[i] += unit_weight * (scale[k] - 1.0)
+        rows = BLOCK * np.arange(1, len(scale)) + SCALE
+        ne.Hcc[rows, rows] += unit_weight
+        ne.bc[rows] += unit_weight * (scale[1:] - 1.0)
         cost += 0.5 * unit_weight * float(np.sum((scale[1:] - 1.0) ** 2))
     for k in range(1, len(scale)):
         i, j = BLOCK * k + SCALE, BLOCK * (k - 1) + SCALE

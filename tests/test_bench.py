@@ -126,6 +126,11 @@ def test_targets_come_from_the_figures() -> None:
     assert fps["status"] == "not met" and "tracking 75.0 ms/frame" in fps["where_time_goes"]
     assert "needs 50 ms/frame and takes 100.0: 50.0 ms/frame less" in fps["would_close"]
     assert memory["status"] == "not met" and "+200 MB" in memory["figures"]
+    prefetched = _run_row(100, 10.0, 300.0)
+    prefetched["ms_per_frame"]["wait"] = 2.0  # read and depth ran in the worker thread beside the loop
+    fps = bench.evaluate_targets(_doc(bench, run={"runs": [prefetched]}))[0]
+    assert "needs 50 ms/frame and takes 77.0" in fps["would_close"]
+    assert "worker thread: depth 20.0 ms/frame, read 5.0 ms/frame" in fps["where_time_goes"]
 
     real = {"kind": "real", "frames": 51, "colmap": {"ate_sim3_m": 0.02, "fps": 0.5}, "vo_run": [
         {"depth": "stereo", "ba": False, "ate_sim3_m": 0.03, "fps_wall": 30.0, "wall_s": 1.7, "frames": 51,

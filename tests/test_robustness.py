@@ -124,8 +124,8 @@ def test_a_textureless_stretch_is_flagged_and_tracking_recovers(long_root: Path)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stage", ["depth", "tracking"])
-def test_an_exception_mid_run_writes_what_was_tracked(long_root: Path, tmp_path: Path, stage: str,
+@pytest.mark.parametrize(("stage", "prefetch"), [("depth", "true"), ("depth", "false"), ("tracking", "true")])
+def test_an_exception_mid_run_writes_what_was_tracked(long_root: Path, tmp_path: Path, stage: str, prefetch: str,
                                                       capsys: pytest.CaptureFixture[str],
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     import vo.depth.gt
@@ -143,7 +143,8 @@ def test_an_exception_mid_run_writes_what_was_tracked(long_root: Path, tmp_path:
 
     monkeypatch.setattr(target, method, failing)
     out = tmp_path / "out"
-    code = _vo_run("--root", str(long_root), "--seq", "22", "--depth", "gt", "--out", str(out))
+    code = _vo_run("--root", str(long_root), "--seq", "22", "--depth", "gt", "--out", str(out),
+                   f"depth.prefetch={prefetch}")  # with it, frame 30's depth fails in the worker thread
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1
     assert err[-1].startswith("error: ") and f"the {stage} stage failed at frame 30" in err[-1]

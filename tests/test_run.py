@@ -122,9 +122,10 @@ def test_real_kitti_06_with_stereo_depth(kitti_root: Path, tmp_path: Path) -> No
     assert all(f["dvo_ok"] for f in info["frames"])
 
 
-@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+@pytest.mark.parametrize(("sig", "code", "prefetch"), [(signal.SIGINT, 130, "false"), (signal.SIGTERM, 143, "false"),
+                                                      (signal.SIGINT, 130, "true")])
 def test_ctrl_c_or_sigterm_writes_what_was_tracked(synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                   sig: signal.Signals, code: int) -> None:
+                                                   sig: signal.Signals, code: int, prefetch: str) -> None:
     import vo.pipeline
 
     opened = vo.pipeline.open_frame_source
@@ -149,10 +150,13 @@ def test_ctrl_c_or_sigterm_writes_what_was_tracked(synth_root: Path, tmp_path: P
     monkeypatch.setattr(vo.pipeline, "open_frame_source", lambda *a: (Interrupting(opened(*a)[0]), "00"))
     out = tmp_path / "out"
     assert _vo_run("--dataset", "synthetic", "--root", str(synth_root), "--seq", "00", "--synthetic-frames",
-                   str(SYNTH_FRAMES), "--out", str(out)) == code  # 128 + the signal, as for any program
+                   str(SYNTH_FRAMES), "--out", str(out), f"depth.prefetch={prefetch}") == code  # 128 + the signal
     info = json.loads((out / "run.json").read_text())
-    assert info["interrupted"] is True and info["num_frames"] == 13 and info["stopped_by"] == sig.name
-    assert len(read_kitti(out / "00.txt")) == 13 and (out / "eval.json").is_file()
+    # The signal comes while frame 12 is read; with prefetch that is in the worker thread while
+    # frame 11 is tracked, so the loop stops before or after frame 12, whichever it reaches first.
+    tracked = {13} if prefetch == "false" else {12, 13}
+    assert info["interrupted"] is True and info["num_frames"] in tracked and info["stopped_by"] == sig.name
+    assert len(read_kitti(out / "00.txt")) == info["num_frames"] and (out / "eval.json").is_file()
 
 
 def _assert_failed_cleanly(code: int, capsys: pytest.CaptureFixture[str], out: Path, expected: str) -> None:

@@ -109,7 +109,9 @@ COLMAP_REFERENCE = {"ate_sim3_m": 0.0254, "path_m": 59.9, "registered": 51, "fra
                     "extraction_s": 37.0, "matching_s": 21.0, "mapping_s": 32.0, "cores": 2}
 #: Other processes using more than this many cores on average mark the figures as measured on a shared machine.
 SHARED_CORES = 0.25
-STAGES = ("read", "depth", "tracking", "mapping", "graph", "graph_final", "viz")
+STAGES = ("read", "depth", "wait", "tracking", "mapping", "graph", "graph_final", "viz")
+#: Stages that run in vo-run's worker thread beside the loop when a run records ``wait`` (depth.prefetch).
+BESIDE_LOOP = ("read", "depth")
 
 log = logging.getLogger("bench")
 
@@ -767,10 +769,13 @@ def target_fps(doc: dict) -> dict:
     if t["status"] == "not met":
         budget = 1e3 / TARGET_FPS
         ms = {k: v for k, v in slowest["ms_per_frame"].items() if k in STAGES}
+        beside = {k: ms.pop(k) for k in BESIDE_LOOP if "wait" in ms and k in ms}
         total = sum(ms.values())
         gap = total - budget
         top, top_ms = max(ms.items(), key=lambda kv: kv[1])
         t["where_time_goes"] = f"{slowest['frames']}-frame run: {_stage_lines(ms)} (run.json timings_s)"
+        if beside:
+            t["where_time_goes"] += f"; beside the loop in its worker thread: {_stage_lines(beside)}"
         if top_ms > gap:
             how = (f"{top}, the largest stage, from {top_ms:.1f} to {top_ms - gap:.1f} ms/frame "
                    f"({top_ms / (top_ms - gap):.2f}x faster) with the others as they are")

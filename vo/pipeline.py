@@ -34,7 +34,7 @@ from vo.data.images import to_gray
 from vo.data.kitti import KittiOdometrySequence
 from vo.data.video import VideoSequence
 from vo.depth import depth_requirements, make_depth_source
-from vo.depth.base import DepthSource
+from vo.depth.base import DepthMap, DepthSource
 from vo.errors import ConfigError, DataError
 from vo.eval import TrajectoryEvaluation, evaluate_trajectory
 from vo.geometry import resize_intrinsics, se3_inverse
@@ -43,6 +43,7 @@ from vo.keyframe_map import KeyframeMap
 from vo.mapping import LocalMapper, RetiredKeyframe
 from vo.outputs import StagedOutputDir, write_json, write_map_ply, write_trajectories
 from vo.pose_buffer import PoseBuffer
+from vo.prefetch import OneAhead
 from vo.run_config import RunConfig
 from vo.stop_flag import StopFlag
 from vo.tracking import TrackedFrame, Tracker
@@ -50,7 +51,7 @@ from vo.trajectory_io import Trajectory
 
 log = logging.getLogger(__name__)
 
-STAGES = ("read", "depth", "tracking", "mapping", "graph", "graph_final", "viz", "output")
+STAGES = ("read", "depth", "wait", "tracking", "mapping", "graph", "graph_final", "viz", "output")
 
 
 class FrameSource(Protocol):
@@ -307,15 +308,16 @@ def run_pipeline(
     bar = tqdm(total=total or None, unit="frame", disable=not progress, dynamic_ncols=True)
     start = time.perf_counter()
     frames_iter = source.stream()
-    with StopFlag("frame").installed() as flag, bar:
+    reader = OneAhead(lambda: loop.prepare(frames_iter), enabled=config.depth.prefetch)
+    with StopFlag("frame").installed() as flag, bar, reader:
         try:
-            while limit is None or len(loop.frames) + loop.skipped_before_start < limit:
+            while limit is None or (taken := len(loop.frames) + loop.skipped_before_start) < limit:
                 if flag.stop:
                     loop.interrupted = True
                     break
-                with timer("read"):
-                    frame = next(frames_iter, None)
-                if frame is None or not loop.step(frame, start):
+                with timer("wait") if config.depth.prefetch else contextlib.nullcontext():
+                    prepared = reader.take(ahead=limit is None or taken + 1 < limit)
+                if prepared.frame is None or not loop.step(prepared, start):
                     break
                 bar.update(1)
                 if len(loop.frames) % 10 == 0:
@@ -329,6 +331,20 @@ def run_pipeline(
     loop_s = time.perf_counter() - start
     result = loop.finish(start, loop_s)
     return dataclasses.replace(result, stopped_by=flag.signal) if loop.interrupted else result
+
+
+@dataclass
+class _Prepared:
+    """One frame read, resized and with its depth (:meth:`_Loop.prepare`), or the error that
+    stopped it; ``frame`` None: the source has no more frames."""
+
+    frame: Frame | UnreadableFrame | None
+    work: Frame | None = None
+    gray: np.ndarray | None = None
+    depth: DepthMap | None = None
+    seconds: dict[str, float] = dataclasses.field(default_factory=dict)
+    error: Exception | None = None
+    failed_stage: str | None = None
 
 
 class _Loop:
@@ -364,18 +380,41 @@ class _Loop:
                                   traceback="".join(traceback.format_exception(exc)))
         log.error("%s; writing what was tracked", self.failure.message())
 
-    def step(self, frame: Frame | UnreadableFrame, start: float) -> bool:
-        """Process one frame; False stops the run (too many unreadable frames in a row)."""
-        self.current = frame.index
+    def prepare(self, frames: Iterator[Frame | UnreadableFrame]) -> _Prepared:
+        """Read the next frame, resize it and predict its depth (with ``depth.prefetch`` in the
+        worker thread: it touches no state of the loop but the source and the depth source).
+        Never raises: an error comes back with its stage and frame for :meth:`step` to raise."""
+        timer = StageTimer()
+        frame: Frame | UnreadableFrame | None = None
+        try:
+            with timer("read"):
+                frame = next(frames, None)
+            if frame is None or isinstance(frame, UnreadableFrame):
+                return _Prepared(frame, seconds=timer.seconds)
+            with timer("read"):
+                work = resize_frame(frame, self.size)
+                gray = to_gray(work.image)
+            with timer("depth"):
+                source_frame = frame if self.config.depth.native_resolution else work
+                depth = self.depth_source.predict(source_frame).resized(self.size)
+        except Exception as exc:
+            return _Prepared(frame, seconds=timer.seconds, error=exc, failed_stage=timer.failed_stage)
+        return _Prepared(frame, work, gray, depth, seconds=timer.seconds)
+
+    def step(self, prepared: _Prepared, start: float) -> bool:
+        """Process one prepared frame; False stops the run (too many unreadable frames in a row)."""
+        frame, timer = prepared.frame, self.timer
+        for stage, seconds in prepared.seconds.items():
+            timer.seconds[stage] += seconds
+        if frame is not None:
+            self.current = frame.index
+        if prepared.error is not None:
+            timer.failed_stage = prepared.failed_stage
+            raise prepared.error
         if isinstance(frame, UnreadableFrame):
             return self._drop(frame)
         self.dropped_in_row = 0
-        timer = self.timer
-        with timer("read"):
-            work = resize_frame(frame, self.size)
-            gray = to_gray(work.image)
-        with timer("depth"):
-            depth = self.depth_source.predict(frame if self.config.depth.native_resolution else work).resized(self.size)
+        work, gray, depth = prepared.work, prepared.gray, prepared.depth
         tracker = self.tracker or self._start(work, depth.depth, depth.metric)
         with timer("tracking"):
             tracked = tracker.track(work.index, work.timestamp, gray, depth.depth,

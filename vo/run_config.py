@@ -26,11 +26,15 @@ class DepthConfig:
         native_resolution: run the depth source on the source's full-size frame (then resize the
             depth to the working size) instead of on the working-size frame.
         stereo: SGBM settings for ``stereo``.
+        prefetch: read the next frame and predict its depth in a worker thread while the current
+            one is tracked (same results, one frame read ahead; ``timings_s`` then gives the
+            worker's read and depth seconds and, as ``wait``, the time the loop waited for it).
     """
 
     source: str = "auto"
     native_resolution: bool = False
     stereo: StereoConfig = field(default_factory=StereoConfig)
+    prefetch: bool = True
 
 
 @dataclass(frozen=True)

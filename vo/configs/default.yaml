@@ -21,6 +21,7 @@ depth:  # the depth source.
     speckle_window: 100  # largest blob (pixels) of disparity outliers removed; 0 disables the filter.
     speckle_range: 2  # disparity variation (pixels) allowed inside a connected blob.
     min_disparity_px: 1.0  # disparities below this (far points, unreliable depth) are invalid.
+  prefetch: true  # read the next frame and predict its depth in a worker thread while the current one is tracked (same results, one frame read ahead; ``timings_s`` then gives the worker's read and depth seconds and, as ``wait``, the time the loop waited for it).
 tracking:  # keyframes, motion model, scale (``vo.tracking.TrackingConfig``).
   dvo:  # solver settings.
     levels: 5  # pyramid levels (5 at 416x128 goes down to 26x8); fewer are used if the image is too small for them (a level needs at least ``min_level_size`` pixels per side).

@@ -55,3 +55,10 @@ def test_bench_long_runs_resumes_and_writes_its_table(tmp_path: Path, capsys: py
     (tmp_path / "out" / "claims" / "04").write_text(f"{os.getppid()}\n")  # another live process has it
     assert bench.main([*args, "--redo"]) == 0
     assert "04: another bench_long process has it; skipped" in capsys.readouterr().out
+    (tmp_path / "out" / "claims" / "04").unlink()
+    assert bench.main([*args, "ba.enabled=false"]) == 0  # another config: its result is not reused
+    out = capsys.readouterr().out
+    assert "done before with the overrides '', not 'ba.enabled=false': run again" in out
+    assert "1 runs to do, 1 done before" in out
+    (run,) = json.loads((tmp_path / "LONG.json").read_text())["runs"]
+    assert run["overrides"] == "ba.enabled=false" and run["exit_code"] == 0

@@ -210,10 +210,16 @@ class _ScaledDepth:
 
 
 @pytest.mark.slow
-def test_relative_unit_depth_past_the_window_keeps_the_trajectory(long_root: Path) -> None:
+@pytest.mark.parametrize("ba", ["off", "on"])
+def test_relative_unit_depth_past_the_window_keeps_the_trajectory(long_root: Path, ba: str) -> None:
     source = KittiOdometrySequence(long_root, "22", camera=2, with_depth=True)
-    metric = run_pipeline(source, make_depth_source("gt"), RunConfig(), progress=False)
-    relative = run_pipeline(source, _ScaledDepth(50.0), RunConfig(), progress=False)
+    config = RunConfig()
+    # The adjustment trusts a relative-unit source (a network) less than metric depth by design
+    # (ba.prior_weight against ba.prior_weight_metric); with both weights equal it must not care
+    # about the unit either (measured 0.0205 m against 0.0189; with its default weights 0.0375).
+    config = replace(config, ba=replace(config.ba, enabled=ba == "on", prior_weight=config.ba.prior_weight_metric))
+    metric = run_pipeline(source, make_depth_source("gt"), config, progress=False)
+    relative = run_pipeline(source, _ScaledDepth(50.0), config, progress=False)
     assert metric.failure is None and relative.failure is None
     assert len(relative.frames) == LONG_FRAMES and relative.graph_stats["fallbacks"] == 0
     ate_m, ate_r = _sim3_ate(metric), _sim3_ate(relative)

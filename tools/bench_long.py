@@ -283,7 +283,13 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     results_path = args.out / "results.json"
     results = load_results(results_path)
-    todo = [(s, d) for s in args.seq for d in args.depth if args.redo or f"{s}_{d}" not in results]
+    overrides = " ".join(args.extra)
+    todo = [(s, d) for s in args.seq for d in args.depth
+            if args.redo or f"{s}_{d}" not in results or results[f"{s}_{d}"].overrides != overrides]
+    for s, d in todo:
+        if f"{s}_{d}" in results and not args.redo:
+            print(f"{s} {d}: done before with the overrides {results[f'{s}_{d}'].overrides!r}, "
+                  f"not {overrides!r}: run again", flush=True)
     print(f"{len(todo)} runs to do, {len(results)} done before", flush=True)
     start = time.perf_counter()
     done = 0

@@ -2,10 +2,10 @@
 
 ``vo-run --depth model`` and ``--depth gt`` differ in two ways: the shape of each depth map (its
 error after the map's own scale is fixed) and the consistency of that scale from frame to frame
-(a monocular network's unit drifts a little). This tool runs vo-run's pipeline (default
-RunConfig, same tracker and pose graph) on one or more synthetic worlds with depth maps that
-isolate each one, built per frame from the model's prediction ``p`` and the rendered depth ``g``
-with ``s = median(g / p)`` (the frame's own scale):
+(a monocular network's unit drifts a little). This tool runs vo-run's front end (default
+RunConfig with the bundle adjustment off: the same tracker and pose graph) on one or more
+synthetic worlds with depth maps that isolate each one, built per frame from the model's
+prediction ``p`` and the rendered depth ``g`` with ``s = median(g / p)`` (the frame's own scale):
 
 - ``gt``: ``g`` (what ``--depth gt`` gives);
 - ``model``: ``p`` (what ``--depth model`` gives);
@@ -102,7 +102,7 @@ def run_world(root: Path, seq: str, model: OnnxDepthSource, frames: int, *, real
     from vo.pipeline import run_pipeline
     from vo.run_config import RunConfig
 
-    config = load_config(RunConfig, None, [f"max_frames={frames}"])
+    config = load_config(RunConfig, None, [f"max_frames={frames}", "ba.enabled=false"])  # the front end's budget
     if not real:
         ensure_sequence(root, seq, frames=frames, width=config.width, height=config.height)
     out: dict[str, dict[str, float]] = {}

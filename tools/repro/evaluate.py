@@ -112,12 +112,14 @@ def _quiet() -> Iterator[io.StringIO]:
 
 
 def vo_run(depth: str, seq: Sequence, out: Path, overrides: tuple[str, ...] = ()) -> dict:
-    """``vo-run`` on ``seq`` with ``depth`` (model, gt, stereo or an .onnx path): ATE after Sim(3),
-    the snippet ATE of the whole trajectory, DVO failures."""
+    """``vo-run``'s front end (``ba.enabled=false`` unless ``overrides`` say otherwise: the paper's
+    pipeline has no bundle adjustment) on ``seq`` with ``depth`` (model, gt, stereo or an .onnx
+    path): ATE after Sim(3), the snippet ATE of the whole trajectory, DVO failures."""
     from bench import vo_run_in_process
 
     argv = ["--root", str(seq.root), "--seq", seq.seq, "--camera", str(seq.camera), "--depth", depth,
-            "--no-progress", "--rerun", "off", *(["--max-frames", str(seq.frames)] if seq.frames else []), *overrides]
+            "--no-progress", "--rerun", "off", *(["--max-frames", str(seq.frames)] if seq.frames else []),
+            "ba.enabled=false", *overrides]
     wall, info = vo_run_in_process(argv, out)
     ev = info.get("evaluation") or {}
     shutil.rmtree(out, ignore_errors=True)

@@ -200,7 +200,7 @@ def _section_table1(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]
     lines += ["Paper (KITTI Eigen split, LiDAR, K (M)):", "", header, "|" + "---|" * (len(metric_names) + 1)]
     for name, vals in doc["paper"].items():
         lines.append(f"| {name} | " + " | ".join(_f(vals[m]) for m in metric_names) + " |")
-    lines += ["", "Trajectories with each model (`vo-run`, default config, shipped pipeline; ATE after Sim(3); "
+    lines += ["", "Trajectories with each model (`vo-run`'s front end, `ba.enabled=false`; ATE after Sim(3); "
               "snippet ATE of the supplement's protocol: each 5-frame snippet tracked on its own, per-snippet scale):", "",
               "| configuration | " + " | ".join(f"{s['sequence']}: ATE Sim(3) m / failed | snippet ATE m"
                                                 for s in next(iter(doc["rows"].values())).get("vo_run", [])) + " |",

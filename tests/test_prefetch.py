@@ -43,7 +43,7 @@ def test_one_ahead_returns_every_result_in_order_and_starts_the_next_in_the_back
         assert [reader.take() for _ in range(3)] == [2, 3, 4]
         assert reader.take(ahead=False) == 5
     assert len(calls) == 5  # nothing started after ahead=False
-    assert all(name.startswith("prefetch") for name in calls[1:])
+    assert all(name.startswith("prefetch") for name in calls)
 
 
 def test_one_ahead_disabled_calls_in_the_caller_only_when_asked() -> None:

@@ -532,12 +532,16 @@ def run_world(ctx: Context, frames: int) -> tuple[Path, str]:
 
 
 def section_run(ctx: Context) -> dict:
-    """Section 4: vo-run with the shipped model, each run its own process, at each length."""
+    """Section 4: vo-run with the shipped model and the default config (the bundle adjustment as
+    ``vo/configs/default.yaml`` sets it: what a user gets), each run its own process, at each length."""
+    from vo.run_config import RunConfig
+
     s = ctx.settings
     root, world = run_world(ctx, max(s.run_lengths))
+    ba = RunConfig().ba.enabled
     rows = []
     for n in s.run_lengths:
-        argv = _run_argv(root, RUN_SEQ, 2, "model", n, ctx.threads, False)
+        argv = _run_argv(root, RUN_SEQ, 2, "model", n, ctx.threads, ba)
         runs = [_run_figures(*vo_run_child(argv, ctx.work / f"run_{n}")) for _ in range(s.repeats)]
         row = _median_run(runs, "fps_loop") | {"repeats": len(runs)}
         for key in ("fps_loop", "fps_wall", "wall_s", "peak_rss_mb"):
@@ -545,7 +549,7 @@ def section_run(ctx: Context) -> dict:
         row["ms_per_frame"] = {k: 1e3 * v / row["frames"] for k, v in row["timings_s"].items()}
         row["fps_per_stage"] = {k: row["frames"] / v for k, v in row["timings_s"].items() if k in STAGES and v > 0}
         rows.append(row)
-    return {"world": world, "runs": rows, "depth": "model (vo/models/depth.onnx)", "threads": ctx.threads}
+    return {"world": world, "runs": rows, "depth": "model (vo/models/depth.onnx)", "threads": ctx.threads, "ba": ba}
 
 
 # ---------------------------------------------------------------- 5. training step
@@ -997,7 +1001,9 @@ def page_depth(fig: dict) -> list[str]:
 
 
 def page_run(fig: dict) -> list[str]:
-    out = [f"`vo-run --depth model` on {fig['world']}, {fig['threads']} threads, each run in a child process; frames/s "
+    ba = {True: "on", False: "off"}.get(fig.get("ba"), "off, not recorded")
+    out = [f"`vo-run --depth model` (default config; bundle adjustment {ba}) on {fig['world']}, {fig['threads']} "
+           "threads, each run in a child process; frames/s "
            "of the loop (run.json `fps`) and of the stages (frames / the stage's seconds); peak RSS from run.json "
            "`peak_rss_mb` (VmHWM of that process).", ""]
     rows = [[str(r["frames"]), f"{r['fps_loop']:.1f}", f"{r['fps_wall']:.1f}",

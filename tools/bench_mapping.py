@@ -194,7 +194,7 @@ def targets(results: dict, worlds: list[str], real: bool, variants: list[str]) -
     lines.append(f"- 20 frames/s end to end with BA and the shipped model: {_verdict(ok)} (frames/s of the loop: "
                  + ", ".join(f"{k.split('/')[0]} {f:.1f}" for k, f in fps) + "; see the load column).")
     lines.append("- Long drive (`tools/bench_long.py`) t_err under 2 % with `--depth model`: not measured by this "
-                 "tool; see docs/LONG_DRIVE.md (front end alone).")
+                 "tool; see docs/LONG_DRIVE_BA.md (with BA) and docs/LONG_DRIVE.md (front end alone).")
     lines.append("")
     return lines + findings(results, variants)
 

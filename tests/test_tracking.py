@@ -7,7 +7,8 @@ import pytest
 from dvo_scene import K_416, PlaneWorld, ate_rmse, forward_trajectory
 
 from vo.errors import ConfigError
-from vo.geometry import se3_inverse
+from vo.geometry import rotation_angle_deg, se3_exp, se3_inverse
+from vo.mapping import MapperUpdate
 from vo.scale import align_depth_scale, ground_plane_height
 from vo.tracking import Tracker, TrackingConfig
 
@@ -25,8 +26,8 @@ def sequence(world: PlaneWorld) -> tuple[np.ndarray, list[tuple[np.ndarray, np.n
     return gt, [world.render(T, supersample=1) for T in gt]
 
 
-def _run(frames, config=None, depth_scales=None, replace=None):
-    tracker = Tracker(K_416, config or TrackingConfig())
+def _run(frames, config=None, depth_scales=None, replace=None, mapper=None):
+    tracker = Tracker(K_416, config or TrackingConfig(), mapper=mapper)
     out = []
     for i, (image, depth) in enumerate(frames):
         if replace is not None and i in replace:
@@ -95,6 +96,38 @@ def test_random_depth_scale_per_frame_gives_one_trajectory_scale(sequence):
             assert f.scale * scales[i] == pytest.approx(scales[0], rel=0.01)
     ate_se3, _ = ate_rmse(est, gt, with_scale=False)
     assert ate_se3 > 10 * ate_sim3  # without the scale the trajectory is far off: the check bites
+
+
+class _MovingMapper:
+    """Stands in for the bundle adjustment: moves every new keyframe by one world-frame
+    correction, as a window that shifts a keyframe after the front end has tracked it."""
+
+    def __init__(self, correction: np.ndarray) -> None:
+        self.correction = correction
+
+    def add_keyframe(self, index, gray, depth, T_world_cam):
+        return MapperUpdate(poses={index: self.correction @ T_world_cam}, depth=None, relative=None, stats={})
+
+
+def test_a_keyframe_moved_by_the_mapper_keeps_the_tracked_velocity(sequence):
+    """The next frame's guess continues the tracked motion from the moved keyframe; the mapper's
+    correction is not read as a frame's motion (if it were, DVO would start every frame after a
+    keyframe a correction off, and lose track)."""
+    gt, frames = sequence
+    correction = se3_exp(np.array([0.0, np.radians(3.0), 0.0, 1.2, 0.0, 0.6]))
+    _, out, est = _run(frames, mapper=_MovingMapper(correction))
+    keyframes = [i for i, f in enumerate(out) if f.is_keyframe]
+    assert len(keyframes) >= 3
+    assert all(f.dvo_ok for f in out)
+    # Every step into a frame that is not a keyframe is the true motion (the ones into keyframes
+    # carry the correction by construction).
+    for i in range(1, FRAMES):
+        if i in keyframes:
+            continue
+        step, true = se3_inverse(est[i - 1]) @ est[i], se3_inverse(gt[i - 1]) @ gt[i]
+        err = se3_inverse(true) @ step
+        assert np.linalg.norm(err[:3, 3]) < 0.02 * np.linalg.norm(true[:3, 3]), i
+        assert rotation_angle_deg(err) < 0.1, i
 
 
 def test_camera_height_gives_metric_scale(sequence):

@@ -223,8 +223,11 @@ class Tracker:
         new_kf = (ok and self._needs_keyframe(kf, result)) or self._failures >= self.config.lost_after
         scale = None
         if new_kf:
+            T_tracked = T_world_cur
             scale, T_world_cur = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf)
             self._failures = 0
+            if self.mapper is not None:
+                self._carry_velocity(T_world_cur @ se3_inverse(T_tracked))
         self._record(index, T_world_cur)
         return TrackedFrame(
             index=index, timestamp=float(timestamp), T_world_cam=T_world_cur, is_keyframe=new_kf,
@@ -292,7 +295,7 @@ class Tracker:
         scale = self._metric_scale(depth)
         if scale is None:
             scale = 1.0
-        self._push_keyframe(index, gray, depth, colour, T, scale)
+        T = self._push_keyframe(index, gray, depth, colour, T, scale)
         self._record(index, T)
         return TrackedFrame(
             index=index, timestamp=float(timestamp), T_world_cam=T, is_keyframe=True, keyframe_index=index,
@@ -305,6 +308,16 @@ class Tracker:
             return self._prev[-1][1]
         (_, T_a), (_, T_b) = self._prev
         return T_b @ (se3_inverse(T_a) @ T_b)
+
+    def _carry_velocity(self, correction: np.ndarray) -> None:
+        """Move the previous frame's pose in the motion model by the mapper's correction of the
+        new keyframe (``T_refined T_tracked^-1``, in the world frame), so that the next guess
+        keeps the tracked velocity. Without it the correction reads as one frame's motion, and
+        is repeated at every frame after (an unseen world with the adjustment: a correction of
+        four keyframe spacings sent DVO off track for the remaining 440 frames)."""
+        if self._prev:
+            prev_index, T_prev = self._prev[-1]
+            self._prev[-1] = (prev_index, correction @ T_prev)
 
     def _record(self, index: int, T_world_cam: np.ndarray) -> None:
         # Chained products drift off SO(3) by rounding; the constant-velocity guess would amplify it.

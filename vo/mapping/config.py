@@ -13,9 +13,10 @@ class BAConfig:
 
     Attributes:
         enabled: run the bundle adjustment at every new keyframe (False: the tracker takes each
-            keyframe's depth as given, the front end alone). Off by default: over the long drives
-            it lowers the shipped model's error on 10 of 11 sequences, but on an unseen world
-            (vo-synth 24) it sent the front end off track (docs/mapping.md, "Where it stands").
+            keyframe's depth as given, the front end alone). On by default: on twelve unseen
+            600-frame worlds it lowers the shipped model's t_err on nine and the ATE on ten, and
+            it keeps one on track that the front end alone loses (docs/mapping.md, "Where it
+            stands").
         window: keyframes in the window (the oldest one is held fixed: it sets the gauge).
         points: active points in the whole window; each keyframe hosts ``points / window``.
         prior_weight: weight of a relative-unit depth source's (a network's) inverse depth as a
@@ -72,7 +73,7 @@ class BAConfig:
         depth_check_weight: factor on a contradicted point's prior weight (0 < w <= 1).
     """
 
-    enabled: bool = False
+    enabled: bool = True
     window: int = 7
     points: int = 1500
     prior_weight: float = 1e4

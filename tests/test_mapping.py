@@ -351,7 +351,8 @@ def test_with_the_model_ba_keeps_a_fast_turn_on_track_that_the_front_end_loses(t
     from vo.run_config import RunConfig
 
     # Rendered as `vo-synth --seq 25 --frames 600 --look varied --exposure-changes --moving-object`
-    # (another frame count lays out another street), the first 100 frames tracked.
+    # (that drive loops back to its start, so a shorter rendering is another street), the first
+    # 100 frames tracked.
     root = ensure_sequence(tmp_path_factory.mktemp("turn"), "25", frames=600, look="varied",
                            exposure_changes=True, moving_object=True, progress=False)
     results = {}

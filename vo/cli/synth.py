@@ -19,9 +19,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="dataset root to write into (created if missing)")
     p.add_argument("--seq", required=True, help="sequence id, e.g. 03; every id is a different world")
     p.add_argument("--frames", type=int, default=None,
-                   help="number of frames (default 200; with --poses, all the file's poses); the street is laid "
-                   "out along them plus 100 more, so another count can give another world (world 05 with "
-                   "40 and 80 frames differs from the first frame on): compare runs of the same count")
+                   help="number of frames (default 200; with --poses, all the file's poses); a longer sequence "
+                   "starts with the same frames, except where its path comes back near itself (a loop "
+                   "keeps objects off every pass, so the first frames change too)")
     p.add_argument("--width", type=int, default=416, help="image width in pixels (default 416)")
     p.add_argument("--height", type=int, default=128, help="image height in pixels (default 128)")
     p.add_argument("--seed", type=int, default=0, help="extra seed mixed with the sequence id (default 0)")

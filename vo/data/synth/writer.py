@@ -19,12 +19,13 @@ Raw layout (readable by :class:`vo.data.kitti.KittiRawDrive`)::
 A sequence is rendered into a hidden temporary folder that is renamed into place last, so an
 interrupted run never leaves a sequence that looks complete.
 
-The sequence id (and seed) picks the world and the drive: the default drive is generated for 4000
-frames and a sequence takes its first ``frames`` poses, so a longer sequence starts with the same
-poses. The street is laid out along them plus 100 more, and that layout was meant to depend on a
-prefix of the path only (``build_world``), but it does not always: world 05 with 40 and 80 frames
-differs from the first image on (2026-12-23; 2 and 6 frames of world 10 match,
-``test_frames_do_not_change_the_world``). Compare runs rendered with the same frame count.
+The sequence id (and seed) picks the world; the number of frames does not change it, loops aside:
+the default drive is generated for 4000 frames and a sequence takes its first ``frames`` poses,
+and the street is laid out along them plus 100 more, so a longer sequence starts with the same
+images (only content beyond the laid-out street, more than about 100 m past the last frame, can
+differ), except where the longer path comes back near itself: objects are kept off every pass, so
+a loop changes the street at its start too (world 25's 600-frame drive returns to its first pose
+at frame 540, and its first frames differ from a 100-frame rendering's).
 
 With ``poses`` (a real trajectory, e.g. a whole KITTI sequence), the street is laid out along the
 poses; where they come back to a place at another height, every frame is rendered with the view

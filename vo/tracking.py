@@ -223,11 +223,8 @@ class Tracker:
         new_kf = (ok and self._needs_keyframe(kf, result)) or self._failures >= self.config.lost_after
         scale = None
         if new_kf:
-            T_tracked = T_world_cur
             scale, T_world_cur = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf)
             self._failures = 0
-            if self.mapper is not None:
-                self._carry_velocity(T_world_cur @ se3_inverse(T_tracked))
         self._record(index, T_world_cur)
         return TrackedFrame(
             index=index, timestamp=float(timestamp), T_world_cam=T_world_cur, is_keyframe=new_kf,
@@ -314,7 +311,8 @@ class Tracker:
         new keyframe (``T_refined T_tracked^-1``, in the world frame), so that the next guess
         keeps the tracked velocity. Without it the correction reads as one frame's motion, and
         is repeated at every frame after (an unseen world with the adjustment: a correction of
-        four keyframe spacings sent DVO off track for the remaining 440 frames)."""
+        four keyframe spacings sent DVO off track for the remaining 440 frames). Before the first
+        frame is recorded there is no motion model to move."""
         if self._prev:
             prev_index, T_prev = self._prev[-1]
             self._prev[-1] = (prev_index, correction @ T_prev)
@@ -420,7 +418,9 @@ class Tracker:
             if anchor != new:
                 self.graph.add_between(anchor, new, T_anchor_new, information)
         refined = update.depth if update.depth is not None else depth
-        return update.poses.get(index, T_world_cam), refined
+        T_refined = update.poses.get(index, T_world_cam)
+        self._carry_velocity(T_refined @ se3_inverse(T_world_cam))
+        return T_refined, refined
 
     def _subsample_points(self, gray: np.ndarray, depth: np.ndarray,
                           colour: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:

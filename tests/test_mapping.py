@@ -335,13 +335,15 @@ def test_ba_with_exact_depth_stays_close_to_the_front_end(synth_root) -> None:
     assert ate(mapped) <= 1.1 * ate(front)
 
 
-def test_with_the_model_ba_keeps_a_fast_turn_on_track_that_the_front_end_loses(tmp_path_factory) -> None:
+def test_with_the_model_ba_halves_the_front_ends_ate_through_a_fast_turn(tmp_path_factory) -> None:
     """The issue's end-to-end check, ATE with BA at most half that without, with the shipped model.
     It does not hold on every world: on the 200-frame worlds 01-09 the adjustment changes the ATE
-    by x0.91-1.33 (docs/MAPPING_RESULTS.md). It holds where the front end alone loses track: vo-synth
-    world 25 (varied look, exposure changes, a moving car; never used to tune anything) turns at
-    4.3 deg a frame from frame 20 on. Measured (2-core AMD EPYC, AVX2), first 100 frames: front end
-    alone 61 not tracked by DVO, ATE after Sim(3) 24.8 m; with the adjustment 0 frames, 3.0 m."""
+    by x0.91-1.33 (docs/MAPPING_RESULTS.md). It holds through a fast turn: vo-synth world 25
+    (varied look, exposure changes, a moving car; never used to tune anything) turns at 4.3 deg a
+    frame from frame 20 on. Measured (2-core AMD EPYC, AVX2), first 200 frames, every frame
+    tracked by DVO in both: front end alone ATE after Sim(3) 7.59 m, with the adjustment 3.00 m
+    (x0.40). (Before the tracker retried failed frames from rest, the front end alone lost 61 of
+    the first 100 frames there.)"""
     from vo.config import load_config
     from vo.data.kitti import KittiOdometrySequence
     from vo.data.synth import ensure_sequence
@@ -352,19 +354,19 @@ def test_with_the_model_ba_keeps_a_fast_turn_on_track_that_the_front_end_loses(t
 
     # Rendered as `vo-synth --seq 25 --frames 600 --look varied --exposure-changes --moving-object`
     # (that drive loops back to its start, so a shorter rendering is another street), the first
-    # 100 frames tracked.
+    # 200 frames tracked.
     root = ensure_sequence(tmp_path_factory.mktemp("turn"), "25", frames=600, look="varied",
                            exposure_changes=True, moving_object=True, progress=False)
     results = {}
     for enabled in ("false", "true"):
         result = run_pipeline(KittiOdometrySequence(root, "25", camera=2), make_depth_source("model"),
-                              load_config(RunConfig, None, [f"ba.enabled={enabled}", "max_frames=100"]), progress=False)
+                              load_config(RunConfig, None, [f"ba.enabled={enabled}", "max_frames=200"]), progress=False)
         ate = evaluate_trajectory(result.gt, result.est, alignments=("sim3",)).to_dict()["ate_rmse_m[sim3]"]
         failed = int(np.sum(~result.frames.column("dvo_ok")))
         results[enabled] = (ate, failed)
-        print(f"ba.enabled={enabled}: ATE[sim3] {ate:.3f} m, {failed} of 100 frames not tracked by DVO")
+        print(f"ba.enabled={enabled}: ATE[sim3] {ate:.3f} m, {failed} of 200 frames not tracked by DVO")
     (ate_off, failed_off), (ate_ba, failed_ba) = results["false"], results["true"]
-    assert failed_off >= 20 and failed_ba <= 5
+    assert failed_off <= 5 and failed_ba <= 5  # both tracked through: the ATE compares two trajectories
     assert ate_ba <= 0.5 * ate_off
 
 

@@ -98,6 +98,32 @@ def test_random_depth_scale_per_frame_gives_one_trajectory_scale(sequence):
     assert ate_se3 > 10 * ate_sim3  # without the scale the trajectory is far off: the check bites
 
 
+def _stop(step: float, stop_at: int, frames: int) -> np.ndarray:
+    """Driving straight at ``step`` metres per frame, standing still from frame ``stop_at`` on."""
+    poses = [np.eye(4)]
+    for i in range(1, frames):
+        poses.append(poses[-1] @ se3_exp(np.array([0, 0, 0, 0, 0, step if i < stop_at else 0.0])))
+    return np.stack(poses)
+
+
+@pytest.mark.parametrize("retry", [True, False])
+def test_a_sudden_stop_is_tracked_from_rest(world, retry):
+    """At 1.5 m per frame the constant-velocity guess of the first frame after a stop is 1.5 m
+    off, outside DVO's basin; retried from the previous frame's pose it is tracked, and so is
+    every frame after. Without the retry each later frame repeats the old velocity and fails."""
+    gt = _stop(1.5, 7, 12)
+    frames = [world.render(T, supersample=1) for T in gt]
+    _, out, est = _run(frames, config=TrackingConfig(retry_at_rest=retry))
+    failed = [i for i, f in enumerate(out) if not f.dvo_ok]
+    if not retry:
+        assert failed == list(range(7, 12))
+        return
+    assert failed == []
+    err = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
+    assert err.max() < 0.005 * _path_length(gt)
+    assert np.linalg.norm(est[-1, :3, 3] - est[7, :3, 3]) < 0.01  # it stands still
+
+
 class _MovingMapper:
     """Stands in for the bundle adjustment: moves every new keyframe by one world-frame
     correction, as a window that shifts a keyframe after the front end has tracked it."""

@@ -7,7 +7,8 @@ becomes the new keyframe when too little of the keyframe stays in view or it mov
 the source's scale (``keyframe_scale="source"``), rescaled to the previous keyframe's geometry
 (``"align"``, :func:`vo.scale.align_depth_scale`), or scaled to metres with the ground plane when
 a camera height is given, so the trajectory has one scale. When DVO fails the
-frame keeps the motion-model pose and is flagged; after ``lost_after`` failures in a row the
+frame is tried again from rest (the previous frame's pose, the keyframe's); if that fails too it
+keeps the motion-model pose and is flagged; after ``lost_after`` failures in a row the
 current frame is made a keyframe at that pose so that tracking can restart.
 
 Only the depth of frames that become keyframes is used. Poses are ``T_world_cam`` with the
@@ -56,6 +57,12 @@ class TrackingConfig:
             levels converge at once; stopping at level 1 costs about a quarter of a full-size
             solve, and the graph weights the coarser measurement by its own (smaller)
             information.
+        retry_at_rest: when DVO fails from the constant-velocity guess, solve again from the
+            previous frame's pose (no motion since it) and from the keyframe's, and keep the
+            successful solve with the lowest photometric error (a few of DSO's motion hypotheses).
+            A guess is only as good as the last velocity: after a wrongly tracked frame, or where
+            the motion changes abruptly, it starts DVO outside its basin, and every frame after
+            repeats the wrong velocity. Costs one or two solves, and only on a failure.
         lost_after: consecutive DVO failures after which the current frame becomes a keyframe at
             its motion-model pose.
         motion_information: information of the motion-model measurement that links a failed
@@ -93,6 +100,7 @@ class TrackingConfig:
     keyframe_rotation_deg: float = 5.0
     extra_keyframes: int = 1
     extra_finest_level: int = 0
+    retry_at_rest: bool = True
     lost_after: int = 2
     motion_information: float = 0.01
     keyframe_scale: str = "source"
@@ -125,6 +133,8 @@ class TrackedFrame:
             per input unit; metres per unit with ``camera_height``); None for other frames.
         in_view_fraction, photometric_error: of the DVO solve against the keyframe.
         dropped: the frame could not be read; its pose is the motion model's (``dvo_ok`` False).
+        from_rest: DVO failed from the motion model's guess and was tracked from rest
+            (``TrackingConfig.retry_at_rest``).
     """
 
     index: int
@@ -137,6 +147,7 @@ class TrackedFrame:
     in_view_fraction: float
     photometric_error: float
     dropped: bool = False
+    from_rest: bool = False
 
 
 @dataclass
@@ -207,6 +218,10 @@ class Tracker:
         kf = self._keyframes[-1]
         T_pred = self._predict()
         result = kf.reference.track(gray, se3_inverse(T_pred) @ kf.T_world_cam)
+        from_rest = False
+        if not result.success and self.config.retry_at_rest:
+            result = self._retry_at_rest(index, gray, kf, result)
+            from_rest = result.success
         ok = result.success
         T_world_cur = kf.T_world_cam @ se3_inverse(result.T_cur_ref) if ok else T_pred
         self._add_to_graph(index, T_world_cur, kf, result)
@@ -230,6 +245,7 @@ class Tracker:
             index=index, timestamp=float(timestamp), T_world_cam=T_world_cur, is_keyframe=new_kf,
             keyframe_index=kf.index, dvo_ok=ok, scale=scale,
             in_view_fraction=result.in_view_fraction, photometric_error=result.photometric_error,
+            from_rest=from_rest,
         )
 
     def skip(self, index: int, timestamp: float) -> TrackedFrame:
@@ -305,6 +321,18 @@ class Tracker:
             return self._prev[-1][1]
         (_, T_a), (_, T_b) = self._prev
         return T_b @ (se3_inverse(T_a) @ T_b)
+
+    def _retry_at_rest(self, index: int, gray: np.ndarray, kf: _Keyframe, failed: DvoResult) -> DvoResult:
+        """DVO from the previous frame's pose and from the keyframe's (``retry_at_rest``): the
+        successful solve with the lowest photometric error, or ``failed`` if none succeeds."""
+        T_kf_prev = se3_inverse(self._prev[-1][1]) @ kf.T_world_cam
+        guesses = [T_kf_prev] if np.allclose(T_kf_prev, np.eye(4)) else [T_kf_prev, np.eye(4)]
+        solved = [r for r in (kf.reference.track(gray, T) for T in guesses) if r.success]
+        if not solved:
+            return failed
+        best = min(solved, key=lambda r: r.photometric_error)
+        logger.info("frame %d: DVO failed from the motion model, tracked from rest", index)
+        return best
 
     def _carry_velocity(self, correction: np.ndarray) -> None:
         """Move the previous frame's pose in the motion model by the mapper's correction of the

@@ -93,8 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     state = " (interrupted: partial run)" if result.interrupted else " (stopped by a failure: partial run)" \
         if result.failure is not None else ""
     failed = summary.run_info["num_failed_frames"]
-    print(f"{len(result.frames)} frames at {result.fps:.1f} frames/s{state}; {failed} not tracked by DVO, "
-          f"{len(result.dropped_frames)} dropped; {stages}")
+    rest = summary.run_info["num_tracked_from_rest"]
+    print(f"{len(result.frames)} frames at {result.fps:.1f} frames/s{state}; {failed} not tracked by DVO "
+          f"({rest} more tracked from rest), {len(result.dropped_frames)} dropped; {stages}")
     if summary.evaluation is not None:
         print(summary.evaluation.format_table())
     print(f"wrote {summary.out}")

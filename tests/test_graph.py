@@ -155,10 +155,13 @@ def test_motion_edge_information_is_isotropic_per_block():
     np.testing.assert_allclose(block_diagonal_information(info), np.diag([2.0, 2, 2, 50, 50, 50]))
 
 
-def _step(graph: PoseGraph, i: int, T: np.ndarray, info: np.ndarray) -> None:
+def _step(graph: PoseGraph, i: int, T: np.ndarray, info: np.ndarray, attitude: bool = False) -> None:
     graph.add_pose(i, T)
     if i:
         graph.add_between(i - 1, i, np.linalg.inv(_pose_at(i - 1)) @ _pose_at(i), info)
+    if attitude:
+        down = np.array([0.0, 1.0, 0.0])
+        graph.add_attitude(i, _pose_at(i)[:3, :3].T @ down, down, 0.05)
     graph.update()
 
 
@@ -189,10 +192,13 @@ def test_kept_nodes_stay_in_the_window():
     assert graph.stats.skipped_factors == 0
 
 
-def test_a_failed_smoother_step_is_recovered_and_counted(monkeypatch: pytest.MonkeyPatch):
+@pytest.mark.parametrize("attitude", [False, True])
+def test_a_failed_smoother_step_is_recovered_and_counted(monkeypatch: pytest.MonkeyPatch, attitude: bool):
+    """Also with an attitude measurement on every node: it holds 2 of a pose's 6 directions, so
+    the re-seeded window still needs its prior (without one the re-seed itself fails)."""
     graph = PoseGraph(GraphConfig(window=5))
     for i in range(8):
-        _step(graph, i, _pose_at(i), np.eye(6) * 1e4)
+        _step(graph, i, _pose_at(i), np.eye(6) * 1e4, attitude)
     broken = graph._smoother
 
     class Failing:
@@ -204,11 +210,12 @@ def test_a_failed_smoother_step_is_recovered_and_counted(monkeypatch: pytest.Mon
 
     graph._smoother = Failing()
     noisy = _pose_at(8) @ se3_exp([0.0, 0.0, 0.0, 0.0, 0.0, 0.3])
-    _step(graph, 8, noisy, np.eye(6) * 1e4)  # the initial guess is 0.3 off; the measurement is right
+    _step(graph, 8, noisy, np.eye(6) * 1e4, attitude)  # the initial guess is 0.3 off; the measurement is right
     for i in range(9, 14):
-        _step(graph, i, _pose_at(i), np.eye(6) * 1e4)
+        _step(graph, i, _pose_at(i), np.eye(6) * 1e4, attitude)
     assert graph.stats.fallbacks == 1 and graph.stats.fallback_steps == [8]
     assert "Indeterminant" in graph.stats.errors[0]
+    assert len(graph.stats.errors) == 1  # the re-seed worked (no "priors only" note)
     # The re-seeded smoother used the window's factors: node 8 is where its measurement puts it.
     np.testing.assert_allclose(graph.estimate(13)[:3, 3], _pose_at(13)[:3, 3], atol=1e-4)
     final = graph.optimize()
@@ -234,3 +241,66 @@ def test_a_failed_batch_solve_keeps_the_online_estimates(monkeypatch: pytest.Mon
     final = graph.optimize()
     assert graph.stats.batch_failed and sorted(final) == list(range(5))
     np.testing.assert_allclose(final[4], _pose_at(4), atol=1e-6)
+
+
+def _biased_chain(attitude_sigma: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """A straight 40-step drive whose relative measurements all pitch up by 0.5 deg and yaw left
+    by 0.3 deg (a biased front end), with or without an attitude measurement per pose that says
+    the road's normal (camera y, down) is the world's down. Returns (gt, final poses)."""
+    n = 40
+    gt = [np.eye(4)]
+    for _ in range(n - 1):
+        gt.append(gt[-1] @ se3_exp([0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+    graph = PoseGraph(GraphConfig(information_scale=1.0))
+    bias = se3_exp([np.radians(0.5), np.radians(0.3), 0.0, 0.0, 0.0, 0.0])
+    info = np.diag([1e4, 1e4, 1e4, 1e2, 1e2, 1e2])  # 0.57 deg and 0.1 m per step
+    down = np.array([0.0, 1.0, 0.0])
+    T = np.eye(4)
+    for i in range(n):
+        if i:
+            T = T @ (se3_inverse(gt[i - 1]) @ gt[i]) @ bias
+        graph.add_pose(i, T)
+        if i:
+            graph.add_between(i - 1, i, se3_inverse(gt[i - 1]) @ gt[i] @ bias, info)
+        if attitude_sigma is not None:
+            graph.add_attitude(i, gt[i][:3, :3].T @ down, down, attitude_sigma)
+        graph.update()
+    final = graph.optimize()
+    return np.stack(gt), np.stack([final[i] for i in range(n)])
+
+
+def _tilt_and_heading_deg(T: np.ndarray) -> tuple[float, float]:
+    """Angle of the camera's y axis from the world's, and of its z axis about the world's y."""
+    y, z = T[:3, 1], T[:3, 2]
+    return float(np.degrees(np.arccos(np.clip(y[1], -1, 1)))), float(np.degrees(np.arctan2(z[0], z[2])))
+
+
+def test_attitude_measurements_hold_pitch_and_roll_but_not_heading():
+    gt, free = _biased_chain(None)
+    _, held = _biased_chain(np.radians(2.0))
+    tilt_free, heading_free = _tilt_and_heading_deg(free[-1])
+    tilt_held = [_tilt_and_heading_deg(T)[0] for T in held]
+    heading_held = _tilt_and_heading_deg(held[-1])[1]
+    assert tilt_free > 15.0  # 39 steps of 0.5 deg: the bias accumulates without them
+    # Each pose's own measurement holds it: within the measurement's 2 deg at the open end, where
+    # only one neighbour pulls, and to a fifth of a degree away from it (free: 4-18 deg there).
+    assert max(tilt_held) < 2.0 and max(tilt_held[:-8]) < 0.2
+    # Heading is not observed by a vertical direction: it drifts about the same with and without.
+    assert abs(heading_free) > 8.0 and heading_held == pytest.approx(heading_free, abs=1.0)
+    # The path stays level with them: the height error at the end is far smaller.
+    assert abs(held[-1][1, 3] - gt[-1][1, 3]) < 0.1 * abs(free[-1][1, 3] - gt[-1][1, 3])
+
+
+def test_bad_attitude_measurements_are_refused():
+    graph = PoseGraph(GraphConfig())
+    graph.add_pose(0, np.eye(4))
+    down = np.array([0.0, 1.0, 0.0])
+    with pytest.raises(ValueError, match="pose 3 must be added"):
+        graph.add_attitude(3, down, down, 0.1)
+    with pytest.raises(ValueError, match="sigma must be positive"):
+        graph.add_attitude(0, down, down, 0.0)
+    with pytest.raises(ValueError, match="camera direction"):
+        graph.add_attitude(0, np.zeros(3), down, 0.1)
+    with pytest.raises(ValueError, match="world direction"):
+        graph.add_attitude(0, down, np.array([np.nan, 1.0, 0.0]), 0.1)
+    assert graph.stats.attitude_factors == 0

@@ -183,6 +183,30 @@ def test_source_scale_does_not_drift_with_distance_dependent_depth_error(sequenc
     assert errors["source"] < 0.5 * errors["align"]
 
 
+@pytest.mark.parametrize("sigma", [5.0, None])
+def test_each_keyframe_measures_its_road_attitude_in_the_graph(sequence, sigma):
+    """With a graph, every keyframe whose depth shows the road adds one attitude measurement
+    (``road_attitude_sigma_deg``), its direction in the world set by the first: the plane world's
+    road normal, the world's y axis, to a tenth of a degree. None adds none."""
+    from vo.graph import PoseGraph
+
+    _, frames = sequence
+    graph = PoseGraph()
+    tracker = Tracker(K_416, TrackingConfig(road_attitude_sigma_deg=sigma), graph)
+    out = [tracker.track(i, 0.1 * i, image, depth) for i, (image, depth) in enumerate(frames)]
+    keyframes = sum(f.is_keyframe for f in out)
+    if sigma is None:
+        assert graph.stats.attitude_factors == 0
+        return
+    assert keyframes >= 2 and graph.stats.attitude_factors == keyframes
+    assert np.degrees(np.arccos(tracker._road_world @ np.array([0.0, 1.0, 0.0]))) < 0.1
+
+
+def test_road_attitude_sigma_must_be_positive():
+    with pytest.raises(ConfigError, match="road_attitude_sigma_deg"):
+        TrackingConfig(road_attitude_sigma_deg=0.0)
+
+
 def test_camera_height_must_be_positive():
     with pytest.raises(ConfigError, match="camera_height must be positive"):
         TrackingConfig(camera_height=-1.65)

@@ -8,6 +8,9 @@ the right, which is the convention of :attr:`vo.dvo.DvoResult.information`. The 
 ``Gaussian.Information(information_scale * information)`` inside a robust kernel, so a wrong
 measurement (a DVO solve stuck in a bad minimum) is down-weighted instead of bending the graph.
 The first pose gets a tight prior (it fixes the gauge; monocular scale is fixed by the depth).
+An attitude measurement (:meth:`PoseGraph.add_attitude`: a direction seen in one camera that is
+known in the world, such as the road's normal) becomes an ``AttitudeFactorPose3`` on that pose,
+which constrains its pitch and roll but not its heading.
 
 Online cost: plain iSAM2 on a long chain re-eliminates more of the tree as it grows (measured:
 0.13 -> 0.54 ms per update from 100 to 3000 nodes), so the online estimate comes from gtsam's
@@ -134,6 +137,7 @@ class GraphStats:
         fallbacks: smoother steps that failed and were recovered by re-seeding the smoother.
         fallback_steps: the frame (newest key) of each of them.
         skipped_factors: measurements on keys that had left the window (batch solve only).
+        attitude_factors: attitude measurements added (:meth:`PoseGraph.add_attitude`).
         batch_failed: the final batch solve failed; the online estimates were used instead.
         errors: the first few error messages (one line each).
     """
@@ -141,6 +145,7 @@ class GraphStats:
     fallbacks: int = 0
     fallback_steps: list[int] = field(default_factory=list)
     skipped_factors: int = 0
+    attitude_factors: int = 0
     batch_failed: bool = False
     errors: list[str] = field(default_factory=list)
 
@@ -150,7 +155,8 @@ class GraphStats:
 
     def to_dict(self) -> dict[str, object]:
         return {"fallbacks": self.fallbacks, "fallback_steps": list(self.fallback_steps),
-                "skipped_factors": self.skipped_factors, "batch_failed": self.batch_failed,
+                "skipped_factors": self.skipped_factors, "attitude_factors": self.attitude_factors,
+                "batch_failed": self.batch_failed,
                 "errors": list(self.errors)}
 
 
@@ -209,6 +215,53 @@ class PoseGraph:
     def _prior_noise(self) -> gtsam.noiseModel.Base:
         return gtsam.noiseModel.Isotropic.Sigma(6, self.config.prior_sigma)
 
+    def _robust(self, noise: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        """``noise`` inside the configured robust kernel (if any)."""
+        if self.config.robust_kernel == "none":
+            return noise
+        kernel_type = (
+            gtsam.noiseModel.mEstimator.Huber
+            if self.config.robust_kernel == "huber"
+            else gtsam.noiseModel.mEstimator.Cauchy
+        )
+        return gtsam.noiseModel.Robust.Create(kernel_type.Create(self.config.robust_threshold), noise)
+
+    def add_attitude(self, i: int, direction_cam: np.ndarray, direction_world: np.ndarray, sigma_rad: float) -> None:
+        """Add a measurement of pose ``i``'s attitude: the unit vector ``direction_cam``, seen in
+        camera ``i``, is ``direction_world`` in the world (``R_world_i @ direction_cam ==
+        direction_world``), with an isotropic standard deviation ``sigma_rad`` on its 2-D tangent
+        error and the robust kernel of the DVO measurements. Constrains pitch and roll about that
+        direction, not the rotation about it.
+
+        Raises:
+            ValueError: the pose was never added, a direction is not a finite non-zero 3-vector, or
+                the sigma is not positive.
+        """
+        if i not in self._initial:
+            raise ValueError(f"pose {i} must be added before a measurement uses it")
+        if not sigma_rad > 0:
+            raise ValueError(f"attitude measurement on pose {i}: sigma must be positive, got {sigma_rad}")
+        units = []
+        for name, d in (("camera", direction_cam), ("world", direction_world)):
+            d = np.asarray(d, dtype=np.float64).reshape(-1)
+            n = float(np.linalg.norm(d)) if d.shape == (3,) else 0.0
+            if not (np.isfinite(n) and n > 0):
+                raise ValueError(f"attitude measurement on pose {i}: the {name} direction must be a finite "
+                                 f"non-zero 3-vector, got {d}")
+            units.append(gtsam.Unit3(d / n))
+        if not self.config.enabled:
+            return
+        noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, float(sigma_rad)))
+        factor = gtsam.AttitudeFactorPose3(i, units[1], noise, units[0])
+        self.stats.attitude_factors += 1
+        if not self._in_window(i):
+            self._all_factors.add(factor)
+            self._final = None
+            self.stats.skipped_factors += 1
+            return
+        self._add_factor(factor, (i,))
+        self._touch(i)
+
     def add_between(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> None:
         """Add a measurement ``T_i_j`` (camera ``j`` to camera ``i``) with its 6x6 information
         in the (omega, v) right-perturbation convention of :class:`vo.dvo.DvoResult`.
@@ -230,14 +283,7 @@ class PoseGraph:
             info = condition_information(information, self.config.min_eigen_ratio) * self.config.information_scale
         except ValueError as exc:
             raise ValueError(f"measurement {i}-{j}: {exc}") from None
-        noise = gtsam.noiseModel.Gaussian.Information(info)
-        if self.config.robust_kernel != "none":
-            kernel_type = (
-                gtsam.noiseModel.mEstimator.Huber
-                if self.config.robust_kernel == "huber"
-                else gtsam.noiseModel.mEstimator.Cauchy
-            )
-            noise = gtsam.noiseModel.Robust.Create(kernel_type.Create(self.config.robust_threshold), noise)
+        noise = self._robust(gtsam.noiseModel.Gaussian.Information(info))
         factor = gtsam.BetweenFactorPose3(i, j, _pose3(T_i_j), noise)
         if not all(self._in_window(k) for k in (i, j)):
             self._all_factors.add(factor)
@@ -329,7 +375,7 @@ class PoseGraph:
         anchored: set[int] = set()
         for ks, f in factors:
             graph.add(f)
-            if len(ks) == 1:
+            if isinstance(f, gtsam.PriorFactorPose3):  # an attitude factor holds 2 of 6 directions
                 anchored.add(ks[0])
         for root in _component_roots(keys, [ks for ks, _ in factors], anchored):
             graph.add(gtsam.PriorFactorPose3(root, _pose3(estimates[root]), self._prior_noise()))

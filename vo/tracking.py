@@ -34,6 +34,12 @@ from vo.scale import align_depth_scale, ground_plane_height
 
 logger = logging.getLogger(__name__)
 
+#: Pixel stride and RANSAC hypotheses of the road-plane fit for the attitude measurement: 1664
+#: points at 416x128 and 100 hypotheses, a quarter and a third of the scale fit's (the normal needs
+#: fewer; with half the lower image on the road, 100 hypotheses all miss it with probability 2e-6).
+_ROAD_STRIDE = 4
+_ROAD_HYPOTHESES = 100
+
 #: Values of ``TrackingConfig.keyframe_scale``.
 KEYFRAME_SCALES = ("source", "align")
 
@@ -86,6 +92,14 @@ class TrackingConfig:
             where no plane is found).
         scale_min_pixels: fewest co-visible pixels for a keyframe scale alignment; with fewer the
             previous keyframe's factor is reused.
+        road_attitude_sigma_deg: standard deviation (degrees) of a measurement, per keyframe, that
+            the road's normal (the ground plane fitted in the keyframe's depth,
+            :func:`vo.scale.ground_plane_height`) points the same way in the world as at the
+            first keyframe where a plane was found; it goes to the pose graph as an attitude
+            factor (pitch and roll, not heading). A camera on a car keeps its tilt to the road,
+            and roads tilt by a few degrees (grades up to 6-10 %, 3.4-5.7 deg); without it the
+            front end's pitch and roll drift freely (a 3.7 km drive with the model: 29 deg of
+            pitch). None: no such measurement (a handheld camera, or no road in view).
         map_stride: pixel subsampling of the keyframe points kept for the map / viewer.
         map_keyframes: how many of the most recent keyframes keep their points in camera
             coordinates (so :meth:`Tracker.keyframe_points` can place them with final poses);
@@ -106,6 +120,7 @@ class TrackingConfig:
     keyframe_scale: str = "source"
     camera_height: float | None = None
     scale_min_pixels: int = 100
+    road_attitude_sigma_deg: float | None = 5.0
     map_stride: int = 8
     map_keyframes: int = 30
 
@@ -117,6 +132,9 @@ class TrackingConfig:
             raise ConfigError(f"tracking.motion_information must be positive, got {self.motion_information}")
         if self.camera_height is not None and not self.camera_height > 0:
             raise ConfigError(f"tracking.camera_height must be positive (metres), got {self.camera_height}")
+        if self.road_attitude_sigma_deg is not None and not self.road_attitude_sigma_deg > 0:
+            raise ConfigError("tracking.road_attitude_sigma_deg must be positive (degrees) or null, got "
+                              f"{self.road_attitude_sigma_deg}")
 
 
 @dataclass(frozen=True)
@@ -187,6 +205,7 @@ class Tracker:
         self._prev: list[tuple[int, np.ndarray]] = []  # last two (index, T_world_cam)
         self._failures = 0
         self._last_scale = 1.0
+        self._road_world: np.ndarray | None = None
         self._last_information = np.eye(6)  # until the first DVO success
 
     @property
@@ -419,6 +438,7 @@ class Tracker:
         d = np.where(np.isfinite(d) & (d > 0), d * np.float32(scale), 0.0).astype(np.float32)
         if self.mapper is not None:
             T_world_cam, d = self._map_keyframe(index, gray, d, T_world_cam)
+        self._add_road_attitude(index, d, T_world_cam)
         valid = d > 0
         median = float(np.median(d[valid])) if np.any(valid) else 1.0
         self._keyframes.append(_Keyframe(
@@ -433,6 +453,20 @@ class Tracker:
                 self.point_map.add(_to_world(p, T), c)
         self._last_scale = scale
         return T_world_cam
+
+    def _add_road_attitude(self, index: int, depth: np.ndarray, T_world_cam: np.ndarray) -> None:
+        """The keyframe's road normal as an attitude measurement in the graph
+        (``road_attitude_sigma_deg``); the first one found sets its direction in the world."""
+        sigma = self.config.road_attitude_sigma_deg
+        if self.graph is None or sigma is None:
+            return
+        plane = ground_plane_height(np.asarray(depth, dtype=np.float64), self.K, stride=_ROAD_STRIDE,
+                                    iterations=_ROAD_HYPOTHESES)
+        if plane is None:
+            return
+        if self._road_world is None:
+            self._road_world = T_world_cam[:3, :3] @ plane.normal
+        self.graph.add_attitude(index, plane.normal, self._road_world, np.radians(sigma))
 
     def _map_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray,
                       T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -183,22 +183,24 @@ def test_source_scale_does_not_drift_with_distance_dependent_depth_error(sequenc
     assert errors["source"] < 0.5 * errors["align"]
 
 
-@pytest.mark.parametrize("sigma", [5.0, None])
-def test_each_keyframe_measures_its_road_attitude_in_the_graph(sequence, sigma):
-    """With a graph, every keyframe whose depth shows the road adds one attitude measurement
-    (``road_attitude_sigma_deg``), its direction in the world set by the first: the plane world's
-    road normal, the world's y axis, to a tenth of a degree. None adds none."""
+@pytest.mark.parametrize(("sigma", "metric"), [(5.0, False), (None, False), (5.0, True)])
+def test_each_keyframe_measures_its_road_attitude_in_the_graph(sequence, sigma, metric):
+    """With a graph and relative-unit depth, every keyframe whose depth shows the road adds one
+    attitude measurement (``road_attitude_sigma_deg``), its direction in the world set by the
+    first: the plane world's road normal, the world's y axis, to a tenth of a degree. None adds
+    none, and neither does metric depth."""
     from vo.graph import PoseGraph
 
     _, frames = sequence
     graph = PoseGraph()
-    tracker = Tracker(K_416, TrackingConfig(road_attitude_sigma_deg=sigma), graph)
+    tracker = Tracker(K_416, TrackingConfig(road_attitude_sigma_deg=sigma), graph, metric_depth=metric)
     out = [tracker.track(i, 0.1 * i, image, depth) for i, (image, depth) in enumerate(frames)]
     keyframes = sum(f.is_keyframe for f in out)
-    if sigma is None:
+    assert keyframes >= 2
+    if sigma is None or metric:
         assert graph.stats.attitude_factors == 0
         return
-    assert keyframes >= 2 and graph.stats.attitude_factors == keyframes
+    assert graph.stats.attitude_factors == keyframes
     assert np.degrees(np.arccos(tracker._road_world @ np.array([0.0, 1.0, 0.0]))) < 0.1
 
 

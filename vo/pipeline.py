@@ -464,7 +464,8 @@ class _Loop:
         self.tracker = Tracker(work.K, config.tracking,
                                None if self.graph is None else _TimedGraph(self.graph, self.timer),
                                point_map=self.final_map,
-                               mapper=None if self.mapper is None else _TimedMapper(self.mapper, self.timer))
+                               mapper=None if self.mapper is None else _TimedMapper(self.mapper, self.timer),
+                               metric_depth=metric)
         if config.map.enabled and self.observer is not None:
             self.kmap = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
         if self.observer is not None and self.source.gt is not None:

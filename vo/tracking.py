@@ -99,7 +99,10 @@ class TrackingConfig:
             factor (pitch and roll, not heading). A camera on a car keeps its tilt to the road,
             and roads tilt by a few degrees (grades up to 6-10 %, 3.4-5.7 deg); without it the
             front end's pitch and roll drift freely (a 3.7 km drive with the model: 29 deg of
-            pitch). None: no such measurement (a handheld camera, or no road in view).
+            pitch). Relative-unit depth only (a network): with metric depth (ground truth, stereo)
+            the front end holds its tilt better than the roads keep theirs (synthetic worlds 01-09
+            with exact depth: ATE x1.32 with it). None: no such measurement (a handheld camera,
+            or no road in view).
         map_stride: pixel subsampling of the keyframe points kept for the map / viewer.
         map_keyframes: how many of the most recent keyframes keep their points in camera
             coordinates (so :meth:`Tracker.keyframe_points` can place them with final poses);
@@ -190,12 +193,17 @@ class Tracker:
             keyframe goes through: its refined pose and depth replace the tracked pose and the
             source's depth for the front end, the refined poses of the older keyframes replace
             theirs, and its relative pose goes to the graph (None: the front end alone).
+        metric_depth: the depth source gives metres (ground truth, stereo): then no road attitude
+            goes to the graph (``TrackingConfig.road_attitude_sigma_deg`` is for relative-unit
+            depth).
     """
 
     def __init__(self, K: np.ndarray, config: TrackingConfig = TrackingConfig(), graph: PoseGraph | None = None,
-                 *, point_map: KeyframeMap | None = None, mapper: LocalMapper | None = None):
+                 *, point_map: KeyframeMap | None = None, mapper: LocalMapper | None = None,
+                 metric_depth: bool = False):
         self.K = np.asarray(K, dtype=np.float64)
         self.config = config
+        self.metric_depth = metric_depth
         self.graph = graph
         self.point_map = point_map
         self.mapper = mapper
@@ -456,9 +464,10 @@ class Tracker:
 
     def _add_road_attitude(self, index: int, depth: np.ndarray, T_world_cam: np.ndarray) -> None:
         """The keyframe's road normal as an attitude measurement in the graph
-        (``road_attitude_sigma_deg``); the first one found sets its direction in the world."""
+        (``road_attitude_sigma_deg``, relative-unit depth); the first one found sets its direction
+        in the world."""
         sigma = self.config.road_attitude_sigma_deg
-        if self.graph is None or sigma is None:
+        if self.graph is None or sigma is None or self.metric_depth:
             return
         plane = ground_plane_height(np.asarray(depth, dtype=np.float64), self.K, stride=_ROAD_STRIDE,
                                     iterations=_ROAD_HYPOTHESES)

@@ -230,8 +230,8 @@ class PoseGraph:
         """Add a measurement of pose ``i``'s attitude: the unit vector ``direction_cam``, seen in
         camera ``i``, is ``direction_world`` in the world (``R_world_i @ direction_cam ==
         direction_world``), with an isotropic standard deviation ``sigma_rad`` on its 2-D tangent
-        error and the robust kernel of the DVO measurements. Constrains pitch and roll about that
-        direction, not the rotation about it.
+        error and the robust kernel of the DVO measurements. Constrains the two rotations that tilt
+        that direction (pitch and roll for a vertical one), not the rotation about it.
 
         Raises:
             ValueError: the pose was never added, a direction is not a finite non-zero 3-vector, or

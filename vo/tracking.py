@@ -351,10 +351,15 @@ class Tracker:
 
     def _retry_at_rest(self, index: int, gray: np.ndarray, kf: _Keyframe, failed: DvoResult) -> DvoResult:
         """DVO from the previous frame's pose and from the keyframe's (``retry_at_rest``): the
-        successful solve with the lowest photometric error, or ``failed`` if none succeeds."""
-        T_kf_prev = se3_inverse(self._prev[-1][1]) @ kf.T_world_cam
-        guesses = [T_kf_prev] if np.allclose(T_kf_prev, np.eye(4)) else [T_kf_prev, np.eye(4)]
-        solved = [r for r in (kf.reference.track(gray, T) for T in guesses) if r.success]
+        successful solve with the lowest photometric error, or ``failed`` if none succeeds. A guess
+        already tried (the failed one, which a failed result keeps as its ``T_cur_ref``, or the
+        other one: at rest the motion model's guess is the previous pose, and right after a
+        keyframe the previous pose is the keyframe's) is not solved again."""
+        tried = [failed.T_cur_ref]
+        for T in (se3_inverse(self._prev[-1][1]) @ kf.T_world_cam, np.eye(4)):
+            if not any(np.allclose(T, t) for t in tried):
+                tried.append(T)
+        solved = [r for r in (kf.reference.track(gray, T) for T in tried[1:]) if r.success]
         if not solved:
             return failed
         best = min(solved, key=lambda r: r.photometric_error)

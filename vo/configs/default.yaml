@@ -62,7 +62,7 @@ graph:  # pose-graph smoothing (``vo.graph.GraphConfig``).
   batch_max_iterations: 100  # Levenberg-Marquardt iterations of the final :meth:`PoseGraph.optimize`.
   min_eigen_ratio: 1e-06  # smallest eigenvalue of a measurement's information relative to its largest, after scaling rotation and translation to unit mean information each: caps each factor's condition number whatever the depth's unit, so a solve that saw only road or sky cannot make the online system singular.
 ba:  # the local photometric bundle adjustment over the keyframe window (``vo.mapping.BAConfig``; docs/mapping.md).
-  enabled: true  # run it at every new keyframe: refined keyframe poses and depth go to the front end and a relative pose to the graph (false: the front end alone). On twelve unseen 600-frame worlds it lowers the shipped model's t_err on nine and keeps one on track that the front end alone loses (docs/mapping.md, "Where it stands").
+  enabled: true  # run it at every new keyframe: refined keyframe poses and depth go to the front end and a relative pose to the graph (false: the front end alone). On twelve unseen 600-frame worlds it lowers the shipped model's t_err on ten and the ATE on eleven, and the long drives' t_err on all eleven (docs/mapping.md).
   window: 7  # keyframes in the window; the oldest is held fixed (gauge and scale).
   points: 1500  # active points in the whole window (each keyframe hosts points / window).
   prior_weight: 10000.0  # weight of a network's inverse depth as a prior on each point, per unit of relative inverse-depth error squared, in intensity^2 (1e4: a 1 % error costs like a 1.4-level residual).

@@ -14,9 +14,9 @@ class BAConfig:
     Attributes:
         enabled: run the bundle adjustment at every new keyframe (False: the tracker takes each
             keyframe's depth as given, the front end alone). On by default: on twelve unseen
-            600-frame worlds it lowers the shipped model's t_err on nine and the ATE on ten, and
-            it keeps one on track that the front end alone loses (docs/mapping.md, "Where it
-            stands").
+            600-frame worlds it lowers the shipped model's t_err on ten and the ATE on eleven
+            (docs/mapping.md, "Holding pitch and roll"), and the long drives' t_err on all
+            eleven.
         window: keyframes in the window (the oldest one is held fixed: it sets the gauge).
         points: active points in the whole window; each keyframe hosts ``points / window``.
         prior_weight: weight of a relative-unit depth source's (a network's) inverse depth as a

@@ -242,6 +242,35 @@ def test_the_front_ends_depth_inherits_the_images_correction() -> None:
     assert np.mean(given) > 0.06 and np.mean(back) < 0.4 * np.mean(given)
 
 
+@pytest.mark.parametrize("refine_unit", [False, True])
+def test_the_front_ends_depth_keeps_the_sources_unit_unless_told(refine_unit: bool) -> None:
+    """Exact poses held, every keyframe's depth 15 % too far and off in shape: the window's points
+    come to the true depth, so their correction has a median of -14 % (the unit) around a shape
+    correction. With fixed prior scales the front end gets the shape correction at the source's
+    unit (``ba.refine_unit=false``); with ``ba.refine_unit`` it gets the window's unit too."""
+    world = PlaneWorld(seed=1)
+    gt = forward_trajectory(15, seed=1)
+    mapper = LocalMapper(K_416, BAConfig(window=3, prior_weight=1e2, refine_unit=refine_unit), metric=False)
+    units, shapes = [], []
+    for i in range(0, 15, 2):
+        image, depth = world.render(gt[i])
+        vv, uu = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
+        given = (1.15 * depth * (1.0 + 0.2 * np.sin(uu / 23.0 + i) * np.cos(vv / 17.0))).astype(np.float32)
+        update = mapper.add_keyframe(i, image, given, gt[i], hold_poses=True)
+        if update.depth is None:
+            continue
+        ok = depth > 0
+        units.append(np.median(np.log(update.depth[ok] / given[ok])))
+        e = np.log(update.depth[ok] / depth[ok])
+        shapes.append(np.median(np.abs(e - np.median(e))))
+    print(f"median log correction per keyframe {np.round(units, 4)}, shape error handed back {np.mean(shapes):.4f}")
+    assert np.mean(shapes) < 0.04  # the shape is corrected either way (given: 7.6 %)
+    if refine_unit:
+        assert np.all(np.array(units) < np.log(1.0 / 1.08))  # most of the way to the true unit
+    else:
+        assert np.all(np.abs(units) < 0.01)
+
+
 def test_a_point_gone_astray_does_not_reach_the_front_ends_depth(window) -> None:
     """A long drive handed the front end a depth 7e11 times too far where one window point had run
     off to near-zero inverse depth; such a point (and an occluded one) is left out of the correction."""

@@ -8,6 +8,7 @@ from dvo_scene import K_416, PlaneWorld, ate_rmse, forward_trajectory
 
 from vo.errors import ConfigError
 from vo.geometry import rotation_angle_deg, se3_exp, se3_inverse
+from vo.dvo import DvoResult
 from vo.mapping import MapperUpdate
 from vo.scale import align_depth_scale, ground_plane_height
 from vo.tracking import Tracker, TrackingConfig
@@ -122,6 +123,60 @@ def test_a_sudden_stop_is_tracked_from_rest(world, retry):
     err = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
     assert err.max() < 0.005 * _path_length(gt)
     assert np.linalg.norm(est[-1, :3, 3] - est[7, :3, 3]) < 0.01  # it stands still
+
+
+class _ScriptedReference:
+    """Stands in for DVO against a keyframe: the first solve of a frame converges where the
+    script says (``first``: frame -> (pose error in degrees of yaw, photometric error)); any other
+    solve of that frame lands on the true motion at ``good_error``. Every solve is counted."""
+
+    def __init__(self, truth: dict[int, np.ndarray], first: dict[int, tuple[float, float]], good_error: float,
+                 calls: list[int]) -> None:
+        self.truth, self.first, self.good_error, self.calls = truth, first, good_error, calls
+
+    def track(self, gray, T_init):
+        index = int(gray[0, 0])
+        retry = index in self.calls
+        self.calls.append(index)
+        yaw, error = self.first.get(index, (0.0, self.good_error)) if not retry else (0.0, self.good_error)
+        T = self.truth[index] @ se3_exp(np.array([0.0, np.radians(yaw), 0.0, 0.0, 0.0, 0.0]))
+        return DvoResult(T_cur_ref=T, information=np.eye(6), in_view_fraction=0.95, photometric_error=error,
+                         success=True, iterations=5)
+
+
+@pytest.mark.parametrize("ratio", [1.5, None])
+def test_a_wrong_minimum_with_a_jumped_error_is_tracked_again(monkeypatch, ratio):
+    """A success whose photometric error jumps (8 -> 20 levels: a wrong minimum in a sharp turn,
+    5 degrees off, that still passes ``max_photometric_error``) is solved again from rest and the
+    better solve kept (``retry_error_ratio``, DSO's re-track threshold); a normal frame (8 -> 11,
+    within 1.5x) costs no extra solve. With ``retry_error_ratio=None`` only failures are retried."""
+    gt = forward_trajectory(10, seed=3)
+    calls: list[int] = []
+    truth: dict[int, np.ndarray] = {}  # T_cur_ref of frame i against the keyframe, set as keyframes come
+    first = {4: (0.0, 11.0), 6: (5.0, 20.0)}
+    refs: list[_ScriptedReference] = []
+
+    def reference(gray, depth, K, config):
+        kf = int(gray[0, 0])
+        for i in range(len(gt)):
+            truth[i] = se3_inverse(gt[i]) @ gt[kf]
+        refs.append(_ScriptedReference(dict(truth), first, 8.0, calls))
+        return refs[-1]
+
+    monkeypatch.setattr("vo.tracking.DvoReference", reference)
+    tracker = Tracker(K_416, TrackingConfig(retry_error_ratio=ratio, extra_keyframes=0, keyframe_translation=1e9,
+                                            keyframe_rotation_deg=1e9))
+    depth = np.full((128, 416), 10.0, np.float32)
+    out = [tracker.track(i, 0.1 * i, np.full((128, 416), float(i), np.float32), depth) for i in range(len(gt))]
+    est = tracker.finish()
+    yaw_error = rotation_angle_deg((se3_inverse(gt[6]) @ est[6])[:3, :3])
+    assert calls.count(4) == 1  # within the ratio: solved once
+    if ratio is None:
+        assert calls.count(6) == 1 and not out[6].from_rest and yaw_error == pytest.approx(5.0, abs=0.01)
+        return
+    assert calls.count(6) == 3  # from the previous pose and from the keyframe's
+    assert out[6].from_rest and out[6].photometric_error == 8.0 and yaw_error < 1e-6
+    assert [i for i, f in enumerate(out) if f.from_rest] == [6]
 
 
 class _MovingMapper:

@@ -68,7 +68,13 @@ class TrackingConfig:
             successful solve with the lowest photometric error (a few of DSO's motion hypotheses).
             A guess is only as good as the last velocity: after a wrongly tracked frame, or where
             the motion changes abruptly, it starts DVO outside its basin, and every frame after
-            repeats the wrong velocity. Costs one or two solves, and only on a failure.
+            repeats the wrong velocity. Costs one or two solves, and only on a failure (or, with
+            ``retry_error_ratio``, on a suspect success).
+        retry_error_ratio: with ``retry_at_rest``, a success whose photometric error exceeds this
+            many times the previous tracked frame's is retried the same way, and the solve with
+            the lowest error is kept (DSO's re-track threshold, ``setting_reTrackThreshold`` 1.5):
+            in a sharp turn DVO can converge from a wrong velocity to a wrong minimum that still
+            passes ``max_photometric_error``, and the next guess repeats it. None: failures only.
         lost_after: consecutive DVO failures after which the current frame becomes a keyframe at
             its motion-model pose.
         motion_information: information of the motion-model measurement that links a failed
@@ -118,6 +124,7 @@ class TrackingConfig:
     extra_keyframes: int = 1
     extra_finest_level: int = 0
     retry_at_rest: bool = True
+    retry_error_ratio: float | None = 1.5
     lost_after: int = 2
     motion_information: float = 0.01
     keyframe_scale: str = "source"
@@ -215,6 +222,7 @@ class Tracker:
         self._last_scale = 1.0
         self._road_world: np.ndarray | None = None
         self._last_information = np.eye(6)  # until the first DVO success
+        self._last_error: float | None = None  # photometric error of the last tracked frame
 
     @property
     def poses(self) -> dict[int, np.ndarray]:
@@ -244,12 +252,16 @@ class Tracker:
             return self._first_frame(index, timestamp, gray, depth, colour)
         kf = self._keyframes[-1]
         T_pred = self._predict()
-        result = kf.reference.track(gray, se3_inverse(T_pred) @ kf.T_world_cam)
+        guess = se3_inverse(T_pred) @ kf.T_world_cam
+        result = kf.reference.track(gray, guess)
         from_rest = False
-        if not result.success and self.config.retry_at_rest:
-            result = self._retry_at_rest(index, gray, kf, result)
-            from_rest = result.success
+        if self.config.retry_at_rest and self._suspect(result):
+            first = result
+            result = self._retry_at_rest(index, gray, kf, result, guess)
+            from_rest = result is not first
         ok = result.success
+        if ok:
+            self._last_error = result.photometric_error
         T_world_cur = kf.T_world_cam @ se3_inverse(result.T_cur_ref) if ok else T_pred
         self._add_to_graph(index, T_world_cur, kf, result)
         if ok:
@@ -349,21 +361,34 @@ class Tracker:
         (_, T_a), (_, T_b) = self._prev
         return T_b @ (se3_inverse(T_a) @ T_b)
 
-    def _retry_at_rest(self, index: int, gray: np.ndarray, kf: _Keyframe, failed: DvoResult) -> DvoResult:
-        """DVO from the previous frame's pose and from the keyframe's (``retry_at_rest``): the
-        successful solve with the lowest photometric error, or ``failed`` if none succeeds. A guess
-        already tried (the failed one, which a failed result keeps as its ``T_cur_ref``, or the
-        other one: at rest the motion model's guess is the previous pose, and right after a
-        keyframe the previous pose is the keyframe's) is not solved again."""
-        tried = [failed.T_cur_ref]
+    def _suspect(self, result: DvoResult) -> bool:
+        """Whether the motion model's solve is retried: it failed, or (``retry_error_ratio``) its
+        photometric error jumped against the previous tracked frame's."""
+        if not result.success:
+            return True
+        ratio = self.config.retry_error_ratio
+        return ratio is not None and self._last_error is not None and result.photometric_error > ratio * self._last_error
+
+    def _retry_at_rest(self, index: int, gray: np.ndarray, kf: _Keyframe, first: DvoResult,
+                       guess: np.ndarray) -> DvoResult:
+        """DVO from the previous frame's pose and from the keyframe's (``retry_at_rest``): of
+        these and ``first`` (the motion model's solve from ``guess``), the success with the lowest
+        photometric error, or ``first`` if none succeeds. A guess already tried (the motion
+        model's, or the other one: at rest the motion model's guess is the previous pose, and right
+        after a keyframe the previous pose is the keyframe's) is not solved again."""
+        tried = [guess]
         for T in (se3_inverse(self._prev[-1][1]) @ kf.T_world_cam, np.eye(4)):
             if not any(np.allclose(T, t) for t in tried):
                 tried.append(T)
         solved = [r for r in (kf.reference.track(gray, T) for T in tried[1:]) if r.success]
+        if first.success:
+            solved.append(first)
         if not solved:
-            return failed
+            return first
         best = min(solved, key=lambda r: r.photometric_error)
-        logger.info("frame %d: DVO failed from the motion model, tracked from rest", index)
+        if best is not first:
+            logger.info("frame %d: tracked from rest (the motion model's solve %s)", index,
+                        "failed" if not first.success else f"had {first.photometric_error:.1f} levels")
         return best
 
     def _carry_velocity(self, correction: np.ndarray) -> None:

@@ -60,6 +60,13 @@ class BAConfig:
             refined points (a smooth per-region correction of the source's depth); relative-unit
             depth only: metric depth is kept as it is (correcting exact depth with points that
             carry the poses' errors gave 1.77x the front end's ATE on a synthetic world).
+        refine_unit: with fixed prior scales, whether that correction may also change the
+            keyframe's unit (the median of its points' log ratios) and not only its shape. Off,
+            the trajectory's unit stays the depth source's, as fixed scales intend; on, the window's
+            unit goes back to the front end, which tracks at it, and the next keyframe enters the
+            window at it: a loop that lets the unit wander with the window's photometric noise
+            (with the shipped model, held-out worlds 01-09: ATE x0.83 without it, lower on all
+            nine; docs/mapping.md). Free prior scales always pass the unit on (it is theirs).
         graph_information_scale: factor on the information of the relative pose (oldest
             keyframe of the window to the newest) handed to the pose graph, on top of its share
             ``1 / (keyframes - 1)`` (consecutive windows share their observations); 0 adds none.
@@ -89,6 +96,7 @@ class BAConfig:
     block: int = 16
     prior_scale: str = "fixed"
     refine_depth: bool = True
+    refine_unit: bool = False
     graph_information_scale: float = 1.0
     marginalize: bool = False
     depth_check: bool = False

@@ -455,7 +455,8 @@ class LocalMapper:
         the image by normalised convolution (a Gaussian of :data:`_CORRECTION_SPACINGS` times the
         points' mean spacing; far from any point the correction falls back to their median) and
         applied to the dense depth (DSO tracks against the window's projected points; our DVO
-        needs a dense map)."""
+        needs a dense map). With fixed prior scales and without ``ba.refine_unit`` the ratios'
+        median is taken out first: the correction changes the depth's shape, not its unit."""
         H, W = kf.depth.shape
         us, vs, ratios = [], [], []
         T_cam_world = se3_inverse(kf.T_world_cam)
@@ -485,6 +486,8 @@ class LocalMapper:
         if not us or sum(len(r) for r in ratios) < 10:
             return (kf.depth / np.float32(kf.scale)).astype(np.float32)
         u, v, log_ratio = np.concatenate(us), np.concatenate(vs), np.concatenate(ratios)
+        if not (self.free_scale or self.config.refine_unit):
+            log_ratio = log_ratio - np.median(log_ratio)
         pixel = v * W + u
         mass = np.bincount(pixel, minlength=H * W).reshape(H, W).astype(np.float32)
         total = np.bincount(pixel, weights=log_ratio, minlength=H * W).reshape(H, W).astype(np.float32)

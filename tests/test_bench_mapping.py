@@ -42,6 +42,16 @@ def test_the_plane_prior_is_a_ground_plane_with_a_constant_inverse_depth_slope()
     assert d[:64, 0].max() == pytest.approx(tool.PLANE_FAR_M)  # the horizon and above: far
 
 
+def test_the_perfect_network_is_the_rendered_depth_as_relative_unit_depth() -> None:
+    tool = _tool()
+    g = np.full((128, 416), 10.0, np.float32)
+    g[:5] = 0.0
+    source = tool._depth_source("relative-gt", 0.3, 1)
+    d = source.predict(_frame(3, g))
+    assert source.name == "relative-gt" and not d.metric
+    np.testing.assert_array_equal(d.depth, g)  # no noise, whatever --noise says
+
+
 def test_the_noisy_prior_has_the_asked_noise_and_is_the_same_for_a_frame() -> None:
     tool = _tool()
     g = np.full((128, 416), 10.0, np.float32)
@@ -76,13 +86,13 @@ def test_targets_are_judged_from_the_figures() -> None:
 @pytest.mark.slow
 def test_a_small_run_writes_the_page_and_resumes(tmp_path: Path) -> None:
     page, doc, work = tmp_path / "M.md", tmp_path / "m.json", tmp_path / "work"
-    cmd = [sys.executable, str(REPO / "tools" / "bench_mapping.py"), "--worlds", "01", "--noise-worlds", "01",
+    cmd = [sys.executable, str(REPO / "tools" / "bench_mapping.py"), "--worlds", "01", "--noise-worlds", "01", "--perfect-worlds", "01",
            "--frames", "12", "--no-real", "--threads", "1", "--cache", str(tmp_path / "cache"), "--work", str(work),
            "--page", str(page), "--json", str(doc)]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     results = json.loads(doc.read_text())["results"]
-    assert set(results) == {f"01/{d}/{v}" for d in ("model", "gt", "noisy-gt") for v in ("off", "ba")}
+    assert set(results) == {f"01/{d}/{v}" for d in ("model", "gt", "relative-gt", "noisy-gt") for v in ("off", "ba")}
     assert all(r["frames"] == 12 and np.isfinite(r["ate_sim3_m"]) for r in results.values())
     assert results["01/gt/ba"]["ba_keyframes"] > 0 and results["01/gt/off"]["ba_keyframes"] is None
     assert "## Targets" in page.read_text() and "| 01 | noisy-gt | ba |" in page.read_text()

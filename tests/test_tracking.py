@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from dvo_scene import K_416, PlaneWorld, ate_rmse, forward_trajectory
 
+from vo.dvo import DvoResult
 from vo.errors import ConfigError
 from vo.geometry import rotation_angle_deg, se3_exp, se3_inverse
-from vo.dvo import DvoResult
 from vo.mapping import MapperUpdate
 from vo.scale import align_depth_scale, ground_plane_height
 from vo.tracking import Tracker, TrackingConfig

@@ -11,6 +11,9 @@ shipped ONNX model), and two poor priors that ask how far the images alone carry
 
 - ``noisy-gt``: the rendered depth times ``exp(sigma n)`` with ``n ~ N(0, 1)`` independently per
   pixel and frame (``--noise``, default 0.3, i.e. about 30 %), handed over as relative-unit depth;
+- ``relative-gt``: the rendered depth itself handed over as relative-unit depth: what a perfect
+  network would give, so that the model's figures can be read against the best any network
+  could do through the same relative-unit path (``noisy-gt`` with no noise);
 - ``plane``: a constant-slope ground-plane depth, ``z = h fy / (v - cy)`` below the horizon and
   80 m above it (``h`` = 1.65 m, KITTI's camera height), the same for every frame.
 
@@ -23,7 +26,7 @@ run; ``--redo`` runs everything again. Timings are measured while whatever else 
 machine runs: the page gives the other processes' load for each run.
 
     .venv/bin/python tools/bench_mapping.py [--worlds 01 ... 09] [--frames 200] [--noise-worlds 01 02 03]
-        [--kitti ../shared/data/kitti] [--no-real] [--threads 2] [--variant NAME=OVERRIDES] [--work DIR] [--redo]
+        [--perfect-worlds 01 ... 05] [--kitti ../shared/data/kitti] [--no-real] [--threads 2] [--variant NAME=OVERRIDES] [--work DIR] [--redo]
         [--page docs/MAPPING_RESULTS.md] [--json docs/MAPPING_RESULTS.json]
 """
 
@@ -106,6 +109,10 @@ def _depth_source(name: str, noise: float, threads: int) -> DepthSource:
 
     if name == "noisy-gt":
         return NoisyGtDepthSource(noise)
+    if name == "relative-gt":
+        source = NoisyGtDepthSource(0.0)
+        source.name = "relative-gt"
+        return source
     if name == "plane":
         return PlaneDepthSource()
     return make_depth_source(name, threads=threads)
@@ -178,6 +185,11 @@ def targets(results: dict, worlds: list[str], real: bool, variants: list[str]) -
     span = f"{worlds[0]}-{worlds[-1]}" if worlds else "(none run)"
     lines.append(f"- vo-synth worlds {span}, `--depth model` with BA within 3x of `--depth gt` "
                  f"without: {_verdict(ok)} (ratio per world: " + ", ".join(f"{w} {r:.1f}x" for w, r in have) + ").")
+    perfect = [(w, _get(results, w, "relative-gt", "ba"), _get(results, w, "gt", "off")) for w in worlds]
+    perfect = [(w, p / g) for w, p, g in perfect if p is not None and g]
+    if perfect:
+        lines.append("  The same ratio for a perfect network (`relative-gt` with BA: the rendered depth through the same "
+                     "relative-unit path): " + ", ".join(f"{w} {r:.1f}x" for w, r in perfect) + ".")
     if real:
         m = _get(results, "real", "model", "ba")
         lines.append(f"- Real clip {REAL_SEQ}, camera {REAL_CAMERA}, `--depth model` with BA under 0.1 m: "
@@ -221,13 +233,13 @@ def findings(results: dict, variants: list[str]) -> list[str]:
     """What the runs say beyond the targets: what the adjustment does to ATE and snippet ATE per
     depth source, how far the images carry a poor prior, and what marginalisation buys."""
     lines = ["## What the runs show", ""]
-    for depth in ("model", "gt", "stereo", "noisy-gt", "plane"):
+    for depth in ("model", "gt", "stereo", "relative-gt", "noisy-gt", "plane"):
         ate, snip = _ratios(results, depth, "ba", "off"), _ratios(results, depth, "ba", "off", "snippet_ate_m")
         if ate:
             lines.append(f"- `--depth {depth}`, BA against the front end alone: ATE {_summary(ate)}; snippet ATE "
                          f"{_summary(snip)}.")
     if "marg" in variants:
-        for depth in ("model", "gt", "stereo", "noisy-gt", "plane"):
+        for depth in ("model", "gt", "stereo", "relative-gt", "noisy-gt", "plane"):
             ate = _ratios(results, depth, "marg", "ba")
             if ate:
                 lines.append(f"- Marginalisation (`marg` against `ba`), `--depth {depth}`: ATE {_summary(ate)}.")
@@ -245,7 +257,8 @@ def render(doc: dict) -> str:
            "alignment over the whole run; snippet ATE: mean over 5-frame snippets, each aligned with its own "
            f"scale. Worlds: vo-synth, {settings['frames']} frames, camera 2, 416x128, never used in training. "
            f"Real: KITTI odometry {REAL_SEQ} clip, camera {REAL_CAMERA} (grey). `noisy-gt`: rendered depth times "
-           f"exp({settings['noise']} n) per pixel; `plane`: a constant-slope ground plane (h = {CAMERA_HEIGHT_M} m). "
+           f"exp({settings['noise']} n) per pixel; `relative-gt`: the rendered depth handed over as relative-unit "
+           f"depth (a perfect network); `plane`: a constant-slope ground plane (h = {CAMERA_HEIGHT_M} m). "
            "Variants: " + "; ".join(f"`{k}` = `{' '.join(v)}`" for k, v in variants.items()) + ".", ""]
     out += targets(results, worlds, settings["real"], list(variants))
     out += ["## Every run", "",
@@ -273,6 +286,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="held-out vo-synth worlds for gt and model (rendered into --cache on first use; default 01-09)")
     ap.add_argument("--noise-worlds", nargs="*", default=["01", "02", "03"],
                     help="worlds for the noisy-gt poor prior (default 01 02 03; none: skip it)")
+    ap.add_argument("--perfect-worlds", nargs="*", default=["01", "02", "03", "04", "05"],
+                    help="worlds for relative-gt, the rendered depth as relative-unit depth (a perfect network; "
+                         "default 01-05; none: skip it)")
     ap.add_argument("--frames", type=int, default=200, help="frames per world (default 200)")
     ap.add_argument("--noise", type=float, default=0.3, help="sigma of noisy-gt's log-normal per-pixel noise (default 0.3)")
     ap.add_argument("--kitti", type=Path, default=REPO.parent / "shared" / "data" / "kitti",
@@ -303,6 +319,7 @@ def _variants(extra: list[str], ap: argparse.ArgumentParser) -> dict[str, list[s
 def cases(args: argparse.Namespace, variants: dict[str, list[str]]) -> list[Case]:
     """Every run, worlds first (model, gt), then the poor priors, then the real clip."""
     out = [Case(w, d, v) for w in args.worlds for d in ("model", "gt") for v in variants]
+    out += [Case(w, "relative-gt", v) for w in args.perfect_worlds for v in variants]
     out += [Case(w, "noisy-gt", v) for w in args.noise_worlds for v in variants]
     if not args.no_real:
         out += [Case("real", d, v) for d in ("model", "stereo", "plane") for v in variants]

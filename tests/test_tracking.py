@@ -264,6 +264,12 @@ def test_road_attitude_sigma_must_be_positive():
         TrackingConfig(road_attitude_sigma_deg=0.0)
 
 
+def test_retry_error_ratio_must_be_above_one():
+    with pytest.raises(ConfigError, match="retry_error_ratio must be above 1"):
+        TrackingConfig(retry_error_ratio=1.0)
+    assert TrackingConfig(retry_error_ratio=None).retry_error_ratio is None
+
+
 def test_camera_height_must_be_positive():
     with pytest.raises(ConfigError, match="camera_height must be positive"):
         TrackingConfig(camera_height=-1.65)

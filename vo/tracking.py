@@ -145,6 +145,9 @@ class TrackingConfig:
         if self.road_attitude_sigma_deg is not None and not self.road_attitude_sigma_deg > 0:
             raise ConfigError("tracking.road_attitude_sigma_deg must be positive (degrees) or null, got "
                               f"{self.road_attitude_sigma_deg}")
+        if self.retry_error_ratio is not None and not self.retry_error_ratio > 1.0:
+            raise ConfigError("tracking.retry_error_ratio must be above 1 (at or below it every frame whose error "
+                              f"did not fall would be solved again) or null, got {self.retry_error_ratio}")
 
 
 @dataclass(frozen=True)

@@ -70,6 +70,8 @@ class NoisyGtDepthSource:
 
     def predict(self, frame: Frame) -> DepthMap:
         g = np.asarray(frame.depth, np.float32)
+        if self.sigma == 0:  # relative-gt: the rendered depth as it is, no noise to draw
+            return DepthMap.from_depth(g, metric=False, valid=g > 0)
         rng = np.random.default_rng(frame.index)
         noise = np.exp(self.sigma * rng.standard_normal(g.shape)).astype(np.float32)
         return DepthMap.from_depth(g * noise, metric=False, valid=g > 0)

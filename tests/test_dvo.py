@@ -208,3 +208,54 @@ def test_maskingdepth_edges_helps_with_blurred_depth(tmp_path) -> None:
         errors[threshold] = float(np.mean(snippet_ate(gt, np.stack([poses[i] for i in range(len(frames))])).errors))
     print(f"snippet ATE with blurred depth: all pixels {errors[0.0]:.4f} m, depth edges masked {errors[0.05]:.4f} m")
     assert errors[0.05] < 0.6 * errors[0.0]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_depth_error_weighting_resists_a_tilted_depth_error(seed: int) -> None:
+    """A depth 25 % too deep on one side of the image and 25 % too shallow on the other (the kind
+    of structured error a network makes), 1.2 m forward with 1 deg of yaw, from a motion-model
+    guess 0.2 m short: with ``depth_relative_error`` the pixels whose warp the depth decides count
+    less, and the rotation and translation errors fall below half of the plain solve's."""
+    world = PlaneWorld(seed=seed)
+    ref, depth = world.render(np.eye(4))
+    x = (np.arange(depth.shape[1]) - K_416[0, 2]) / K_416[0, 0]
+    wrong = (depth * (1.0 + 0.25 * x)[None, :]).astype(np.float32)
+    T_world_cur = se3_exp([0.002, np.radians(1.0), 0.001, 0.05, -0.02, 1.2])
+    cur, _ = world.render(T_world_cur)
+    guess = se3_inverse(se3_exp([0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+    errors = {}
+    for eps in (0.0, 0.3):
+        result = estimate_relative_pose(ref, wrong, cur, K_416, DvoConfig(depth_relative_error=eps), T_init=guess)
+        assert result.success
+        errors[eps] = pose_errors(result.T_cur_ref, se3_inverse(T_world_cur))
+    (t_plain, r_plain), (t_weighted, r_weighted) = errors[0.0], errors[0.3]
+    assert r_plain > 0.15 and t_plain > 0.08  # the depth error does bend the plain solve
+    assert r_weighted < 0.5 * r_plain
+    assert t_weighted < 0.5 * t_plain
+
+
+def test_depth_error_weights_follow_the_translation(world, reference_view) -> None:
+    """The factor on each pixel's weight is ``1 / (1 + (e |J_t . t| / s)^2)``: 1 everywhere from a
+    guess without translation, and, for a forward guess, lower where the flow is large (far from
+    the image centre) than near the focus of expansion."""
+    ref = DvoReference(*reference_view, K_416, DvoConfig(depth_relative_error=0.3, depth_noise_scale=5.0))
+    lvl = ref.levels[0]
+    assert ref._depth_weight(lvl, np.eye(4))[0] == pytest.approx(1.0)
+    forward = se3_inverse(se3_exp([0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+    weight, root = ref._depth_weight(lvl, forward)
+    weight, root = weight[: lvl.count], root[: lvl.count]
+    assert root == pytest.approx(np.sqrt(weight))
+    flow = forward[:3, 3].astype(np.float32) @ lvl.jacobian_t[3:6, : lvl.count]
+    assert weight == pytest.approx(1.0 / (1.0 + (0.3 * flow / 5.0) ** 2), rel=1e-5)
+    x = lvl.points[0, : lvl.count]
+    assert np.median(weight[np.abs(x) > 0.5]) < 0.5 * np.median(weight[np.abs(x) < 0.1])
+    assert DvoReference(*reference_view, K_416, DvoConfig(depth_relative_error=0.0))._depth_weight(lvl, forward) is None
+
+
+def test_depth_error_settings_are_checked() -> None:
+    from vo.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="depth_relative_error"):
+        DvoConfig(depth_relative_error=-0.1)
+    with pytest.raises(ConfigError, match="depth_noise_scale"):
+        DvoConfig(depth_noise_scale=0.0)

@@ -368,14 +368,16 @@ def test_with_the_model_ba_lowers_the_front_ends_ate_on_an_unseen_drive(tmp_path
     """The issue's end-to-end check with the shipped model: ATE with BA against without. The
     issue asks for at most half; that is not met. On vo-synth world 25 (varied look, exposure
     changes, a moving car; a turn of 4.3 deg a frame from frame 20 on; never used to tune
-    anything), the whole 600-frame drive, measured 2026-12-24 (ad247bd, 2-core AMD EPYC, AVX2),
-    every frame tracked by DVO in both: front end alone ATE after Sim(3) 7.57 m, with the
-    adjustment 4.42 m (x0.58). Over the thirteen unseen 600-frame worlds of docs/mapping.md the
-    ratio is x0.57-1.46 (lower on 11). Before the front end re-tracked a frame whose photometric
-    error jumps (``tracking.retry_error_ratio``) it lost 47 degrees of heading in that turn
-    (8.42 m) and the adjustment, which recovered it, gave x0.45: the "half" came from a front-end
-    failure. The bound asserted is what the measurement supports with room for last-digit
-    changes (a broken or disabled adjustment gives x1 or worse)."""
+    anything), the whole 600-frame drive, every frame tracked by DVO in both, ATE after Sim(3):
+    measured 2026-12-24 (2-core AMD EPYC, AVX2) with DVO weighing each pixel by its depth error
+    (``tracking.dvo.depth_relative_error``): front end alone 5.61 m, with the adjustment 4.48 m
+    (x0.80). Before that weighting the front end gave 7.57 m and the adjustment 4.42 m (x0.58):
+    the weighting took most of what the adjustment added on this drive. Before the front end
+    re-tracked a frame whose photometric error jumps (``tracking.retry_error_ratio``) it lost 47
+    degrees of heading in that turn (8.42 m) and the adjustment, which recovered it, gave x0.45:
+    that "half" came from a front-end failure. The bound asserted is what the measurement
+    supports with room for last-digit changes (a broken or disabled adjustment gives x1 or
+    worse)."""
     from vo.config import load_config
     from vo.data.kitti import KittiOdometrySequence
     from vo.data.synth import ensure_sequence
@@ -397,7 +399,7 @@ def test_with_the_model_ba_lowers_the_front_ends_ate_on_an_unseen_drive(tmp_path
         print(f"ba.enabled={enabled}: ATE[sim3] {ate:.3f} m, {failed} of 600 frames not tracked by DVO")
     (ate_off, failed_off), (ate_ba, failed_ba) = results["false"], results["true"]
     assert failed_off <= 5 and failed_ba <= 5  # both tracked through: the ATE compares two trajectories
-    assert ate_ba <= 0.7 * ate_off
+    assert ate_ba <= 0.9 * ate_off
 
 
 def test_the_marginal_prior_is_the_leaving_keyframes_information(window) -> None:

@@ -194,7 +194,8 @@ def test_many_unreadable_frames_in_a_row_stop_the_run_with_what_was_tracked(long
 
 
 class _ScaledDepth:
-    """Ground truth divided by a constant: depth in relative units, as a network gives."""
+    """Ground truth divided by a constant: depth in relative units, as a network gives (still
+    exact: DVO weighs it as ground truth, so that only the unit differs)."""
 
     name = "gt/50"
     needs_gt_depth = True
@@ -206,7 +207,7 @@ class _ScaledDepth:
 
     def predict(self, frame: Frame) -> DepthMap:
         d = self.gt.predict(frame)
-        return DepthMap(depth=d.depth / self.factor, valid=d.valid, metric=False)
+        return DepthMap(depth=d.depth / self.factor, valid=d.valid, metric=False, exact=d.exact)
 
 
 @pytest.mark.slow

@@ -28,7 +28,8 @@ def sequence(world: PlaneWorld) -> tuple[np.ndarray, list[tuple[np.ndarray, np.n
 
 
 def _run(frames, config=None, depth_scales=None, replace=None, mapper=None):
-    tracker = Tracker(K_416, config or TrackingConfig(), mapper=mapper)
+    """Track rendered frames with their exact depth (as ``--depth gt``: DVO takes it as exact)."""
+    tracker = Tracker(K_416, config or TrackingConfig(), mapper=mapper, exact_depth=True)
     out = []
     for i, (image, depth) in enumerate(frames):
         if replace is not None and i in replace:

@@ -27,6 +27,15 @@ Jacobian ``J`` fixed (the inverse-compositional saving: no image gradients, no w
 iteration) and rebuild the 6x6 ``J^T W J`` each iteration (iteratively re-weighted least squares);
 that is one (6, N) x (N, 6) product, cheap next to the warp.
 
+Depth that is not exact (``DvoConfig.depth_relative_error``): the least squares above take the
+reference depth as known. A pixel's inverse depth off by a fraction ``e`` moves its warp by ``e``
+times the translation part of its flow, which adds ``e |J_t . t|`` of intensity error to its
+residual (``J_t`` the translation rows of ``J``, linear in inverse depth). Weighing that against
+the photometric noise gives each pixel a fixed factor on its weight for the solve, taken at the
+initial guess; near pixels with gradients along their epipolar lines, whose warp the depth
+decides, count less. This is the per-pixel variance of D3VO's uncertainty-weighted residuals
+with a constant relative error in place of a predicted one (our network predicts none).
+
 Units: images in intensity units 0..255 (uint8 or float), depth in metres or any relative unit
 (translation then comes out in that unit), ``K`` in pixels at the image size.
 """
@@ -39,6 +48,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from vo.errors import ConfigError
 from vo.geometry import depth_pyramid, image_pyramid, orthonormalize, pyramid_intrinsics, se3_exp
 
 logger = logging.getLogger(__name__)
@@ -81,6 +91,22 @@ class DvoConfig:
             reliable: a predicted or resized one blends the two sides, so the warp of those
             pixels is wrong on one side. In log depth the test is unit-free (relative depth works).
             A plane stays in: the road's log depth changes by ``1 / (v - cy)`` per row.
+        depth_relative_error: how far off the reference depth may be, as a relative error of
+            inverse depth (one standard deviation); 0 takes it as exact (the paper's DVO). A
+            pixel whose inverse depth is off by that fraction lands elsewhere by an amount that
+            grows with the translation: its intensity changes by about
+            ``depth_relative_error * |J_t . t|`` (``J_t`` the translation rows of the pixel's warp
+            Jacobian, linear in inverse depth; ``t`` the initial guess's translation, so the
+            weights stay fixed through a solve and its cost is one function). Added in quadrature
+            to ``depth_noise_scale``, this divides the pixel's weight by
+            ``1 + (depth_relative_error * |J_t . t| / depth_noise_scale)^2``: the pixels whose warp
+            depends most on their depth (near, an image gradient along the epipolar line) count
+            less, those the pose alone decides (far, a gradient across it) keep their weight, so a
+            depth that is wrong in a structured way (a network's) bends the pose less. From the
+            identity (no translation) nothing changes.
+        depth_noise_scale: the photometric noise, in intensity units, that the depth's intensity
+            error is weighed against (only the ratio ``depth_relative_error /
+            depth_noise_scale`` matters).
     """
 
     levels: int = 5
@@ -95,6 +121,15 @@ class DvoConfig:
     max_photometric_error: float = 35.0
     max_extrapolation: float = 3.0
     max_depth_gradient: float = 0.05
+    depth_relative_error: float = 0.3
+    depth_noise_scale: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not self.depth_relative_error >= 0:
+            raise ConfigError(f"tracking.dvo.depth_relative_error must be 0 or more, got {self.depth_relative_error}")
+        if not self.depth_noise_scale > 0:
+            raise ConfigError(f"tracking.dvo.depth_noise_scale must be positive (intensity units), got "
+                              f"{self.depth_noise_scale}")
 
 
 @dataclass(frozen=True)
@@ -296,8 +331,9 @@ class DvoReference:
             best_T, best = T, None
             metric = np.array([1.0, 1.0, 1.0, lvl.mean_inv_depth, lvl.mean_inv_depth, lvl.mean_inv_depth])
             previous: np.ndarray | None = None
+            depth_weight = self._depth_weight(lvl, T0)
             for it in range(cfg.max_iterations + 1):
-                ev = self._evaluate(lvl, images[level], T)
+                ev = self._evaluate(lvl, images[level], T, depth_weight)
                 if ev.valid < min_valid or (best is not None and ev.cost > best.cost):
                     T = best_T
                     break
@@ -319,7 +355,8 @@ class DvoReference:
                 final = best
         return self._result(self.levels[finest_level], T0, T, final, iterations)
 
-    def _evaluate(self, lvl: _Level, image: np.ndarray, T: np.ndarray) -> _Evaluation:
+    def _evaluate(self, lvl: _Level, image: np.ndarray, T: np.ndarray,
+                  depth_weight: tuple[np.ndarray, np.ndarray] | None = None) -> _Evaluation:
         R = T[:3, :3].astype(np.float32)
         t = T[:3, 3].astype(np.float32)
         q = R @ lvl.points
@@ -345,6 +382,8 @@ class DvoReference:
         residual[~inside] = 0.0
         valid = int(np.count_nonzero(inside))
         abs_r = np.abs(residual)
+        if depth_weight is not None:
+            abs_r *= depth_weight[1]  # the residual in units of its own noise: Huber on that
         delta = np.float32(self.config.huber_delta)
         if delta > 0:
             weights = delta / np.maximum(abs_r, delta)
@@ -355,8 +394,25 @@ class DvoReference:
             weights = np.ones_like(residual)
             loss_sum = 0.5 * float(np.dot(residual, residual))
         weights *= inside
+        if depth_weight is not None:
+            weights *= depth_weight[0]
         cost = loss_sum / valid if valid else np.inf
         return _Evaluation(residual=residual, weights=weights, valid=valid, cost=cost)
+
+    def _depth_weight(self, lvl: _Level, T: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per-pixel factor ``w = 1 / (1 + (e |J_t . t| / s)^2)`` on the weights and its square root
+        (``e`` = ``depth_relative_error``, ``s`` = ``depth_noise_scale``, ``t`` the translation of
+        ``T``), or None without it. ``J_t . t`` is the intensity change of the pixel's warp when
+        its inverse depth doubles (the translation part of the warp is linear in inverse depth)."""
+        eps = self.config.depth_relative_error
+        if eps <= 0:
+            return None
+        s = np.asarray(T[:3, 3], dtype=np.float32) @ lvl.jacobian_t[3:6]
+        s *= np.float32(eps / self.config.depth_noise_scale)
+        s *= s
+        s += np.float32(1.0)
+        w = np.reciprocal(s, out=s)
+        return w, np.sqrt(w)
 
     @staticmethod
     def _normal_equations(lvl: _Level, ev: _Evaluation) -> tuple[np.ndarray, np.ndarray]:

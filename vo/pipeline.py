@@ -416,7 +416,7 @@ class _Loop:
             return self._drop(frame)
         self.dropped_in_row = 0
         work, gray, depth = prepared.work, prepared.gray, prepared.depth
-        tracker = self.tracker or self._start(work, depth.depth, depth.metric)
+        tracker = self.tracker or self._start(work, depth.depth, depth.metric, depth.exact)
         with timer("tracking"):
             tracked = tracker.track(work.index, work.timestamp, gray, depth.depth,
                                     colour=work.image if work.image.ndim == 3 else None)
@@ -451,7 +451,7 @@ class _Loop:
         self.frames.append(tracked, frame.T_world_cam_gt)
         return True
 
-    def _start(self, work: Frame, depth: np.ndarray, metric: bool) -> Tracker:
+    def _start(self, work: Frame, depth: np.ndarray, metric: bool, exact: bool) -> Tracker:
         config = self.config
         self.K_work = work.K
         self.graph = PoseGraph(config.graph) if config.graph.enabled else None
@@ -465,7 +465,7 @@ class _Loop:
                                None if self.graph is None else _TimedGraph(self.graph, self.timer),
                                point_map=self.final_map,
                                mapper=None if self.mapper is None else _TimedMapper(self.mapper, self.timer),
-                               metric_depth=metric)
+                               metric_depth=metric, exact_depth=exact)
         if config.map.enabled and self.observer is not None:
             self.kmap = KeyframeMap(voxel_size=voxel, max_points=config.map.max_points)
         if self.observer is not None and self.source.gt is not None:

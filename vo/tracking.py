@@ -17,6 +17,7 @@ first frame at the identity; :attr:`TrackedFrame.T_world_cam` is the raw (unsmoo
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
@@ -206,14 +207,17 @@ class Tracker:
         metric_depth: the depth source gives metres (ground truth, stereo): then no road attitude
             goes to the graph (``TrackingConfig.road_attitude_sigma_deg`` is for relative-unit
             depth).
+        exact_depth: the depth is ground truth (:attr:`vo.depth.base.DepthMap.exact`): DVO takes
+            it as exact (``dvo.depth_relative_error`` is not applied).
     """
 
     def __init__(self, K: np.ndarray, config: TrackingConfig = TrackingConfig(), graph: PoseGraph | None = None,
                  *, point_map: KeyframeMap | None = None, mapper: LocalMapper | None = None,
-                 metric_depth: bool = False):
+                 metric_depth: bool = False, exact_depth: bool = False):
         self.K = np.asarray(K, dtype=np.float64)
         self.config = config
         self.metric_depth = metric_depth
+        self._dvo = dataclasses.replace(config.dvo, depth_relative_error=0.0) if exact_depth else config.dvo
         self.graph = graph
         self.point_map = point_map
         self.mapper = mapper
@@ -484,7 +488,7 @@ class Tracker:
         median = float(np.median(d[valid])) if np.any(valid) else 1.0
         self._keyframes.append(_Keyframe(
             index=index, T_world_cam=T_world_cam, depth=d, median_depth=median,
-            reference=DvoReference(gray, d, self.K, self.config.dvo),
+            reference=DvoReference(gray, d, self.K, self._dvo),
         ))
         self._map[index] = self._subsample_points(gray, d, colour)
         while len(self._map) > max(1, self.config.map_keyframes):

@@ -20,20 +20,24 @@ class DepthMap:
         valid: bool (H, W), True where ``depth`` is usable.
         metric: whether ``depth`` is in metres (ground truth, stereo) or up to an unknown scale
             (a monocular network).
+        exact: the depth is ground truth: DVO takes it as it is, without the weighting for depth
+            errors (``tracking.dvo.depth_relative_error``) that a measured or predicted depth gets.
     """
 
     depth: np.ndarray
     valid: np.ndarray
     metric: bool
+    exact: bool = False
 
     @classmethod
-    def from_depth(cls, depth: np.ndarray, *, metric: bool, valid: np.ndarray | None = None) -> DepthMap:
+    def from_depth(cls, depth: np.ndarray, *, metric: bool, valid: np.ndarray | None = None,
+                   exact: bool = False) -> DepthMap:
         """Wrap ``depth``; pixels that are non-finite, not positive, or outside ``valid`` become 0."""
         depth = np.asarray(depth, dtype=np.float32)
         ok = np.isfinite(depth) & (depth > 0)
         if valid is not None:
             ok &= valid
-        return cls(depth=np.where(ok, depth, np.float32(0.0)), valid=ok, metric=metric)
+        return cls(depth=np.where(ok, depth, np.float32(0.0)), valid=ok, metric=metric, exact=exact)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -45,7 +49,7 @@ class DepthMap:
         if size == self.size:
             return self
         depth = cv2.resize(self.depth, size, interpolation=cv2.INTER_NEAREST)
-        return DepthMap(depth=depth, valid=depth > 0, metric=self.metric)
+        return DepthMap(depth=depth, valid=depth > 0, metric=self.metric, exact=self.exact)
 
 
 class DepthSource(Protocol):

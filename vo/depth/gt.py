@@ -21,4 +21,4 @@ class GtDepthSource:
             )
         if frame.depth.shape != frame.image.shape[:2]:
             raise DataError(f"frame {frame.index}: depth shape {frame.depth.shape} differs from the image's")
-        return DepthMap.from_depth(frame.depth, metric=True)
+        return DepthMap.from_depth(frame.depth, metric=True, exact=True)

@@ -62,3 +62,18 @@ def test_bench_long_runs_resumes_and_writes_its_table(tmp_path: Path, capsys: py
     assert "1 runs to do, 1 done before" in out
     (run,) = json.loads((tmp_path / "LONG.json").read_text())["runs"]
     assert run["overrides"] == "ba.enabled=false" and run["exit_code"] == 0
+    # Another process sharing --out ran the sequence while this one waited for it: not run again.
+    results_path = tmp_path / "out" / "results.json"
+    real_claim = bench.claim
+
+    def claim_after_another_process(out: Path, seq: str) -> bool:
+        results = json.loads(results_path.read_text())
+        results["04_gt"]["wall_s"] += 1.0  # its result, written meanwhile
+        results_path.write_text(json.dumps(results))
+        return real_claim(out, seq)
+
+    bench.claim = claim_after_another_process
+    assert bench.main([*args, "--redo", "ba.enabled=false"]) == 0
+    assert "04: done meanwhile by another bench_long process; skipped" in capsys.readouterr().out
+    assert json.loads(results_path.read_text())["04_gt"]["wall_s"] == run["wall_s"] + 1.0
+    assert not (tmp_path / "out" / "claims" / "04").exists()

@@ -293,12 +293,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(todo)} runs to do, {len(results)} done before", flush=True)
     start = time.perf_counter()
     done = 0
+    before = dict(results)
     for seq in tqdm(list(dict.fromkeys(s for s, _ in todo)), desc="sequences", unit="seq"):
         if not claim(args.out, seq):
             tqdm.write(f"{seq}: another bench_long process has it; skipped")
             continue
+        # Another process sharing --out may have run this sequence meanwhile (and released it).
+        now = load_results(results_path)
+        depths = [d for s, d in todo if s == seq and now.get(f"{s}_{d}") == before.get(f"{s}_{d}")]
+        if not depths:
+            release(args.out, seq)
+            tqdm.write(f"{seq}: done meanwhile by another bench_long process; skipped")
+            continue
         root = render(seq, args.poses, args.cache)
-        for depth in [d for s, d in todo if s == seq]:
+        for depth in depths:
             result = run_one(seq, depth, root, args.out, args.threads, args.extra)
             results = save_result(results_path, result)
             done += 1

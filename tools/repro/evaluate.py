@@ -112,14 +112,15 @@ def _quiet() -> Iterator[io.StringIO]:
 
 
 def vo_run(depth: str, seq: Sequence, out: Path, overrides: tuple[str, ...] = ()) -> dict:
-    """``vo-run``'s front end (``ba.enabled=false`` unless ``overrides`` say otherwise: the paper's
-    pipeline has no bundle adjustment) on ``seq`` with ``depth`` (model, gt, stereo or an .onnx
+    """``vo-run``'s front end with the paper's DVO (``ba.enabled=false`` and
+    ``tracking.dvo.depth_relative_error=0`` unless ``overrides`` say otherwise: the paper's pipeline
+    has no bundle adjustment and takes the depth as exact) on ``seq`` with ``depth`` (model, gt, stereo or an .onnx
     path): ATE after Sim(3), the snippet ATE of the whole trajectory, DVO failures."""
     from bench import vo_run_in_process
 
     argv = ["--root", str(seq.root), "--seq", seq.seq, "--camera", str(seq.camera), "--depth", depth,
             "--no-progress", "--rerun", "off", *(["--max-frames", str(seq.frames)] if seq.frames else []),
-            "ba.enabled=false", *overrides]
+            "ba.enabled=false", "tracking.dvo.depth_relative_error=0", *overrides]
     wall, info = vo_run_in_process(argv, out)
     ev = info.get("evaluation") or {}
     shutil.rmtree(out, ignore_errors=True)
@@ -170,7 +171,8 @@ class _CachedDepth:
 
 
 def snippet_protocol(depth: str, seq: Sequence, length: int = 5, stride: int = 1) -> dict:
-    """The supplement's section 2: DVO (vo-run's tracker, default config, no graph, no BA) on the
+    """The supplement's section 2: DVO (vo-run's tracker, default config, no graph, no BA, the
+    depth taken as exact as in the paper: ``tracking.dvo.depth_relative_error=0``) on the
     depth of each ``length``-frame snippet, each snippet tracked on its own from its first frame;
     the snippet ATE (per-snippet scale, :mod:`vo.eval.snippet`) averaged over all snippets."""
     from vo.config import load_config
@@ -184,7 +186,8 @@ def snippet_protocol(depth: str, seq: Sequence, length: int = 5, stride: int = 1
     source = KittiOdometrySequence(seq.root, seq.seq, camera=seq.camera, with_right=needs_stereo, with_depth=needs_gt)
     n = len(source) if not seq.frames else min(seq.frames, len(source))
     frames = list(itertools.islice(iter(source), n))
-    config = load_config(RunConfig, None, ['rerun.mode="off"', "graph.enabled=false", "ba.enabled=false"])
+    config = load_config(RunConfig, None, ['rerun.mode="off"', "graph.enabled=false", "ba.enabled=false",
+                                           "tracking.dvo.depth_relative_error=0"])
     depth_source = _CachedDepth(make_depth_source(depth, stereo=config.depth.stereo))
     errors, failed_frames, lost = [], 0, 0
     for start in range(0, n - length + 1, stride):

@@ -200,7 +200,8 @@ def _section_table1(doc: dict | None) -> tuple[list[str], list[tuple[str, str]]]
     lines += ["Paper (KITTI Eigen split, LiDAR, K (M)):", "", header, "|" + "---|" * (len(metric_names) + 1)]
     for name, vals in doc["paper"].items():
         lines.append(f"| {name} | " + " | ".join(_f(vals[m]) for m in metric_names) + " |")
-    lines += ["", "Trajectories with each model (`vo-run`'s front end, `ba.enabled=false`; ATE after Sim(3); "
+    lines += ["", "Trajectories with each model (`vo-run`'s front end with the paper's DVO, `ba.enabled=false "
+              "tracking.dvo.depth_relative_error=0`; ATE after Sim(3); "
               "snippet ATE of the supplement's protocol: each 5-frame snippet tracked on its own, per-snippet scale):", "",
               "| configuration | " + " | ".join(f"{s['sequence']}: ATE Sim(3) m / failed | snippet ATE m"
                                                 for s in next(iter(doc["rows"].values())).get("vo_run", [])) + " |",
@@ -266,7 +267,7 @@ def _section_snippets(doc: dict | None, table1: dict | None) -> tuple[list[str],
     lines = ["## 4. The supplement's pose protocol: DVO on each 5-frame snippet", ""]
     if doc is None:
         return lines + [f"Not run yet: `{COMMAND} snippets`.", ""], []
-    lines += ["Each snippet tracked on its own from its first frame by `vo-run`'s tracker (no graph, no BA); "
+    lines += ["Each snippet tracked on its own from its first frame by `vo-run`'s tracker (no graph, no BA, the paper's DVO: depth taken as exact); "
               "alignment: per snippet (first frame, least-squares scale); mean +- std over all snippets.", "",
               "| sequence | depth | snippets | snippet ATE m (mean +- std) | snippets lost | DVO failures |",
               "|---|---|---|---|---|---|"]

@@ -46,7 +46,7 @@ def test_the_perfect_network_is_the_rendered_depth_as_relative_unit_depth() -> N
     tool = _tool()
     g = np.full((128, 416), 10.0, np.float32)
     g[:5] = 0.0
-    source = tool._depth_source("relative-gt", 0.3, 1)
+    source = tool._depth_source("relative-gt", 0.3, 1, False)
     d = source.predict(_frame(3, g))
     assert source.name == "relative-gt" and not d.metric
     np.testing.assert_array_equal(d.depth, g)  # no noise, whatever --noise says

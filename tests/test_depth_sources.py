@@ -125,6 +125,35 @@ def test_onnx_source_normalises_as_the_metadata_says_and_resizes_back(tiny_model
     assert grey.depth.shape == (32, 96)
 
 
+def test_onnx_source_mirror_confidence_is_the_disagreement_with_the_mirrored_image(
+    tiny_model: Path, rng: np.random.Generator
+) -> None:
+    """With ``mirror_confidence`` the depth is the plain prediction's, and ``relative_error`` is
+    ``|log inv - log mirror(inv of the mirrored image)|`` after a 5x5 median, at the frame's size;
+    without it there is none."""
+    plain = OnnxDepthSource(tiny_model, threads=1)
+    mirrored = OnnxDepthSource(tiny_model, threads=1, mirror_confidence=True)
+    rgb = rng.integers(0, 256, (32, 96, 3), dtype=np.uint8)
+    inv = plain.inverse_depth(rgb)
+    inv_of_mirror = plain.inverse_depth(np.ascontiguousarray(rgb[:, ::-1]))[:, ::-1]
+    expected = cv2.medianBlur(np.abs(np.log(inv) - np.log(inv_of_mirror)).astype(np.float32), 5)
+    assert expected.mean() > 0.01  # a random network is not symmetric
+    out = mirrored.predict(Frame(0, 0.0, rgb, np.eye(3)))
+    np.testing.assert_allclose(out.depth, plain.predict(Frame(0, 0.0, rgb, np.eye(3))).depth, rtol=1e-5)
+    np.testing.assert_allclose(out.relative_error, expected, rtol=1e-4, atol=1e-6)
+    assert plain.predict(Frame(0, 0.0, rgb, np.eye(3))).relative_error is None
+    big = mirrored.predict(Frame(0, 0.0, cv2.resize(rgb, (300, 100)), np.eye(3)))
+    assert big.relative_error.shape == (100, 300)
+    half = big.resized((150, 50))
+    assert half.relative_error.shape == (50, 150)
+    assert make_depth_source(str(tiny_model), mirror_confidence=True).mirror_confidence
+
+
+def test_depth_map_checks_its_error_map_shape() -> None:
+    with pytest.raises(ValueError, match="relative_error has shape"):
+        DepthMap.from_depth(np.ones((4, 4), np.float32), metric=False, relative_error=np.zeros((4, 3), np.float32))
+
+
 def test_onnx_source_bad_models_are_model_errors(tiny_model: Path, tmp_path: Path) -> None:
     import onnx
 

@@ -234,6 +234,65 @@ def test_depth_error_weighting_resists_a_tilted_depth_error(seed: int) -> None:
     assert t_weighted < 0.5 * t_plain
 
 
+def test_a_depth_error_map_takes_the_wrong_pixels_pull_away() -> None:
+    """The left half of the depth up to 60 % wrong, the right half exact: a per-pixel error map
+    that says so (1.5 on the left, 0 on the right, as a network's self-disagreement would) leaves
+    the solve to the exact half, where the constant ``depth_relative_error`` alone weighs both
+    halves alike. Translation error below 0.3x on each of three scenes, rotation below 0.75x on
+    their mean."""
+    t_ratio, r_plain, r_mapped = [], [], []
+    for seed in (0, 1, 2):
+        world = PlaneWorld(seed=seed)
+        ref, depth = world.render(np.eye(4))
+        x = (np.arange(depth.shape[1]) - K_416[0, 2]) / K_416[0, 0]
+        bad = np.broadcast_to((x < 0)[None, :], depth.shape)
+        wrong = np.where(bad, depth * (1.0 - 1.2 * x)[None, :], depth).astype(np.float32)
+        T_world_cur = se3_exp([0.002, np.radians(1.0), 0.001, 0.05, -0.02, 1.2])
+        cur, _ = world.render(T_world_cur)
+        guess = se3_inverse(se3_exp([0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+        config = DvoConfig(depth_relative_error=0.3)
+        errors = []
+        for error_map in (None, np.where(bad, 1.5, 0.0).astype(np.float32)):
+            result = DvoReference(ref, wrong, K_416, config, depth_error=error_map).track(cur, guess)
+            assert result.success
+            errors.append(pose_errors(result.T_cur_ref, se3_inverse(T_world_cur)))
+        (t0, r0), (t1, r1) = errors
+        assert t0 > 0.15  # the wrong half does bend the solve
+        t_ratio.append(t1 / t0)
+        r_plain.append(r0)
+        r_mapped.append(r1)
+    assert max(t_ratio) < 0.3
+    assert np.mean(r_mapped) < 0.75 * np.mean(r_plain)
+
+
+def test_a_depth_error_map_adds_to_the_constant_error(world, reference_view) -> None:
+    """With a map ``m`` the factor is ``1 / (1 + (hypot(m, e) |J_t . t| / s)^2)``; a map of
+    zeros is the constant weighting, and with ``e = 0`` (exact depth) the map is ignored."""
+    gray, depth = reference_view
+    config = DvoConfig(depth_relative_error=0.3, depth_noise_scale=5.0)
+    rng = np.random.default_rng(0)
+    error_map = rng.uniform(0.0, 1.0, depth.shape).astype(np.float32)
+    mapped = DvoReference(gray, depth, K_416, config, depth_error=error_map)
+    plain = DvoReference(gray, depth, K_416, config)
+    zeros = DvoReference(gray, depth, K_416, config, depth_error=np.zeros_like(depth))
+    forward = se3_inverse(se3_exp([0.0, 0.0, 0.0, 0.1, 0.0, 1.0]))
+    for level in range(mapped.num_levels):
+        lvl = mapped.levels[level]
+        n = lvl.count
+        flow = forward[:3, 3].astype(np.float32) @ lvl.jacobian_t[3:6, :n]
+        expected = 1.0 / (1.0 + (np.hypot(lvl.depth_error[:n], 0.3) * flow / 5.0) ** 2)
+        assert mapped._depth_weight(lvl, forward)[0][:n] == pytest.approx(expected, rel=1e-5)
+        assert np.all(lvl.depth_error[:n] >= 0) and np.all(lvl.depth_error[:n] <= 1)
+        np.testing.assert_allclose(zeros._depth_weight(zeros.levels[level], forward)[0],
+                                   plain._depth_weight(plain.levels[level], forward)[0], rtol=1e-6)
+    assert mapped._depth_weight(mapped.levels[0], forward)[0][: mapped.levels[0].count].mean() < \
+        plain._depth_weight(plain.levels[0], forward)[0][: plain.levels[0].count].mean()
+    exact = DvoReference(gray, depth, K_416, DvoConfig(depth_relative_error=0.0), depth_error=error_map)
+    assert exact.levels[0].depth_error is None and exact._depth_weight(exact.levels[0], forward) is None
+    with pytest.raises(ValueError, match="depth error has shape"):
+        DvoReference(gray, depth, K_416, config, depth_error=error_map[:-1])
+
+
 def test_depth_error_weights_follow_the_translation(world, reference_view) -> None:
     """The factor on each pixel's weight is ``1 / (1 + (e |J_t . t| / s)^2)``: 1 everywhere from a
     guess without translation, and, for a forward guess, lower where the flow is large (far from

@@ -266,6 +266,35 @@ def test_vo_run_on_an_image_folder_with_an_onnx_model(synth_root: Path, tmp_path
                                                      "run.json"]
 
 
+@pytest.mark.parametrize("mirror", [False, True])
+def test_mirror_confidence_reaches_the_keyframes_dvo(synth_root: Path, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch, mirror: bool) -> None:
+    """``depth.mirror_confidence=true`` with an ONNX model: every keyframe's DVO reference gets the
+    network's disagreement map at the working size; without it, none."""
+    pytest.importorskip("torch")
+    import vo.tracking
+
+    model = export_tiny_depth_model(tmp_path / "tiny.onnx")
+    seen: list[np.ndarray | None] = []
+    real = vo.tracking.DvoReference
+
+    def spy(*args, depth_error=None, **kwargs):
+        seen.append(depth_error)
+        return real(*args, depth_error=depth_error, **kwargs)
+
+    monkeypatch.setattr(vo.tracking, "DvoReference", spy)
+    out = tmp_path / "out"
+    assert _vo_run("--root", str(synth_root), "--seq", "00", "--depth", str(model), "--max-frames", "6",
+                   "--threads", "1", "--out", str(out), f"depth.mirror_confidence={str(mirror).lower()}") == 0
+    info = json.loads((out / "run.json").read_text())
+    assert seen and info["config"]["depth"]["mirror_confidence"] is mirror
+    if mirror:
+        assert all(e is not None and e.shape == (info["working_size"][1], info["working_size"][0]) and e.max() > 0
+                   for e in seen)
+    else:
+        assert all(e is None for e in seen)
+
+
 def test_default_yaml_documents_every_key_and_equals_the_defaults() -> None:
     import dataclasses
 

@@ -157,7 +157,7 @@ def test_a_wrong_minimum_with_a_jumped_error_is_tracked_again(monkeypatch, ratio
     first = {4: (0.0, 11.0), 6: (5.0, 20.0)}
     refs: list[_ScriptedReference] = []
 
-    def reference(gray, depth, K, config):
+    def reference(gray, depth, K, config, depth_error=None):
         kf = int(gray[0, 0])
         for i in range(len(gt)):
             truth[i] = se3_inverse(gt[i]) @ gt[kf]

@@ -106,7 +106,7 @@ class Case:
         return f"{self.dataset}/{self.depth}/{self.variant}"
 
 
-def _depth_source(name: str, noise: float, threads: int) -> DepthSource:
+def _depth_source(name: str, noise: float, threads: int, mirror_confidence: bool) -> DepthSource:
     from vo.depth import make_depth_source
 
     if name == "noisy-gt":
@@ -117,7 +117,7 @@ def _depth_source(name: str, noise: float, threads: int) -> DepthSource:
         return source
     if name == "plane":
         return PlaneDepthSource()
-    return make_depth_source(name, threads=threads)
+    return make_depth_source(name, threads=threads, mirror_confidence=mirror_confidence)
 
 
 def run_case(case: Case, args: argparse.Namespace, variants: dict[str, list[str]]) -> dict[str, Any]:
@@ -130,9 +130,9 @@ def run_case(case: Case, args: argparse.Namespace, variants: dict[str, list[str]
     from vo.run_config import RunConfig
 
     overrides = [*variants[case.variant], f"threads={args.threads}"]
-    depth = _depth_source(case.depth, args.noise, args.threads)
+    config = load_config(RunConfig, None, overrides)
+    depth = _depth_source(case.depth, args.noise, args.threads, config.depth.mirror_confidence)
     if case.dataset == "real":
-        config = load_config(RunConfig, None, overrides)
         source = KittiOdometrySequence(args.kitti, REAL_SEQ, camera=REAL_CAMERA, with_right=depth.needs_stereo,
                                        with_depth=depth.needs_gt_depth)
     else:

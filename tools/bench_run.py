@@ -62,7 +62,7 @@ def child(args: argparse.Namespace) -> None:
 
     overrides = [f"max_frames={args.frames}", f"threads={args.threads}", f"graph.enabled={args.graph}"]
     config = load_config(RunConfig, None, overrides)
-    depth = make_depth_source(args.depth, threads=args.threads)
+    depth = make_depth_source(args.depth, threads=args.threads, mirror_confidence=config.depth.mirror_confidence)
     source = KittiOdometrySequence(args.cache, SEQ, camera=2, with_depth=depth.needs_gt_depth)
     start, cpu_start = time.perf_counter(), time.process_time()
     result = run_pipeline(source, depth, config, progress=False)

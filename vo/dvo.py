@@ -181,6 +181,7 @@ class _Level:
     intensity: np.ndarray = field(repr=False)  # (Np,) float32 reference intensity
     jacobian_t: np.ndarray = field(repr=False)  # (6, Np) float32 d r / d xi, rows (omega, v)
     mean_inv_depth: float
+    depth_error: np.ndarray | None = field(default=None, repr=False)  # (Np,) the source's relative error, 0 for padding
 
 
 @dataclass
@@ -222,7 +223,8 @@ def depth_edges(depth: np.ndarray, threshold: float) -> np.ndarray:
     return ~neighbours | (np.hypot(gx, gy) > threshold)
 
 
-def _build_level(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: DvoConfig, level: int = 0) -> _Level:
+def _build_level(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: DvoConfig, level: int = 0,
+                 depth_error: np.ndarray | None = None) -> _Level:
     H, W = gray.shape
     fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
     # Central differences [-1/2, 0, 1/2], as in the official DDVO, on the interior only (the
@@ -263,9 +265,14 @@ def _build_level(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: Dvo
     jac_t[5, :n] = -(ix * x + iy * y) * r
     intensity = np.zeros(n_pad, np.float32)
     intensity[:n] = gray.ravel()[full]
+    error = None
+    if depth_error is not None:
+        error = np.zeros(n_pad, np.float32)
+        error[:n] = depth_error.ravel()[full]
     return _Level(
         fx=fx, fy=fy, cx=cx, cy=cy, width=W, height=H, count=n, points=points, inv_depth=rho,
         intensity=intensity, jacobian_t=jac_t, mean_inv_depth=float(r.mean()) if n else 0.0,
+        depth_error=error,
     )
 
 
@@ -277,9 +284,13 @@ class DvoReference:
         depth: (H, W) z-depth, metres or relative units; 0 or non-finite = invalid.
         K: 3x3 intrinsics in pixels at (H, W).
         config: solver settings.
+        depth_error: optional (H, W) relative error of ``depth`` per pixel, as its source
+            estimates it; added in quadrature to ``config.depth_relative_error`` (ignored when
+            that is 0: the depth is taken as exact).
     """
 
-    def __init__(self, gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: DvoConfig = DvoConfig()):
+    def __init__(self, gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: DvoConfig = DvoConfig(),
+                 *, depth_error: np.ndarray | None = None):
         gray = _as_gray(gray, "reference image")
         depth = np.asarray(depth)
         if depth.shape != gray.shape:
@@ -290,8 +301,14 @@ class DvoReference:
         self.num_levels = _usable_levels(gray.shape, config)
         images = image_pyramid(gray, self.num_levels)
         depths = depth_pyramid(depth, self.num_levels)
+        errors: list[np.ndarray | None] = [None] * self.num_levels
+        if depth_error is not None and config.depth_relative_error > 0:
+            depth_error = np.asarray(depth_error, dtype=np.float32)
+            if depth_error.shape != gray.shape:
+                raise ValueError(f"reference depth error has shape {depth_error.shape}, image has {gray.shape}")
+            errors = image_pyramid(depth_error, self.num_levels)
         self.levels = [
-            _build_level(images[i], depths[i], pyramid_intrinsics(self.K, i), config, i)
+            _build_level(images[i], depths[i], pyramid_intrinsics(self.K, i), config, i, errors[i])
             for i in range(self.num_levels)
         ]
 
@@ -401,14 +418,18 @@ class DvoReference:
 
     def _depth_weight(self, lvl: _Level, T: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Per-pixel factor ``w = 1 / (1 + (e |J_t . t| / s)^2)`` on the weights and its square root
-        (``e`` = ``depth_relative_error``, ``s`` = ``depth_noise_scale``, ``t`` the translation of
+        (``e`` = ``depth_relative_error``, with the source's own error estimate of the pixel added
+        in quadrature where it gave one; ``s`` = ``depth_noise_scale``, ``t`` the translation of
         ``T``), or None without it. ``J_t . t`` is the intensity change of the pixel's warp when
         its inverse depth doubles (the translation part of the warp is linear in inverse depth)."""
         eps = self.config.depth_relative_error
         if eps <= 0:
             return None
         s = np.asarray(T[:3, 3], dtype=np.float32) @ lvl.jacobian_t[3:6]
-        s *= np.float32(eps / self.config.depth_noise_scale)
+        if lvl.depth_error is None:
+            s *= np.float32(eps / self.config.depth_noise_scale)
+        else:
+            s *= np.hypot(lvl.depth_error, np.float32(eps)) * np.float32(1.0 / self.config.depth_noise_scale)
         s *= s
         s += np.float32(1.0)
         w = np.reciprocal(s, out=s)

@@ -419,7 +419,8 @@ class _Loop:
         tracker = self.tracker or self._start(work, depth.depth, depth.metric, depth.exact)
         with timer("tracking"):
             tracked = tracker.track(work.index, work.timestamp, gray, depth.depth,
-                                    colour=work.image if work.image.ndim == 3 else None)
+                                    colour=work.image if work.image.ndim == 3 else None,
+                                    depth_error=depth.relative_error)
         self.frames.append(tracked, frame.T_world_cam_gt)
         observer = self.observer
         if observer is not None:
@@ -622,7 +623,8 @@ def run_to_folder(request: RunRequest, config: RunConfig) -> RunSummary:
     if config.threads:
         cv2.setNumThreads(config.threads)
     source, name = open_frame_source(request, spec, config)
-    depth_source = make_depth_source(spec, threads=config.threads, stereo=config.depth.stereo)
+    depth_source = make_depth_source(spec, threads=config.threads, stereo=config.depth.stereo,
+                                     mirror_confidence=config.depth.mirror_confidence)
     with StagedOutputDir(request.out) as staged:
         viewer = None
         rrd_name = f"{name}.rrd"

@@ -29,12 +29,16 @@ class DepthConfig:
         prefetch: read the next frame and predict its depth in a worker thread while the current
             one is tracked (same results, one frame read ahead; ``timings_s`` then gives the
             worker's read and depth seconds and, as ``wait``, the time the loop waited for it).
+        mirror_confidence: a network also predicts the mirrored image, and DVO counts the pixels
+            where the two disagree as that much less sure of their depth
+            (:class:`vo.depth.onnx_model.OnnxDepthSource`); no effect on the other sources.
     """
 
     source: str = "auto"
     native_resolution: bool = False
     stereo: StereoConfig = field(default_factory=StereoConfig)
     prefetch: bool = True
+    mirror_confidence: bool = False
 
 
 @dataclass(frozen=True)

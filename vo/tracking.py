@@ -244,6 +244,7 @@ class Tracker:
         depth: np.ndarray,
         *,
         colour: np.ndarray | None = None,
+        depth_error: np.ndarray | None = None,
     ) -> TrackedFrame:
         """Track one frame.
 
@@ -254,9 +255,12 @@ class Tracker:
             depth: (H, W) depth of this frame, metres or relative units, 0 / non-finite =
                 invalid; only used if the frame becomes a keyframe.
             colour: optional (H, W, 3) uint8 RGB for the map points (else grey).
+            depth_error: optional (H, W) relative error of ``depth`` per pixel, as the source
+                estimates it (:attr:`vo.depth.base.DepthMap.relative_error`); DVO weighs the
+                keyframe's pixels by it.
         """
         if not self._keyframes:
-            return self._first_frame(index, timestamp, gray, depth, colour)
+            return self._first_frame(index, timestamp, gray, depth, colour, depth_error)
         kf = self._keyframes[-1]
         T_pred = self._predict()
         guess = se3_inverse(T_pred) @ kf.T_world_cam
@@ -284,7 +288,7 @@ class Tracker:
         new_kf = (ok and self._needs_keyframe(kf, result)) or self._failures >= self.config.lost_after
         scale = None
         if new_kf:
-            scale, T_world_cur = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf)
+            scale, T_world_cur = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf, depth_error)
             self._failures = 0
         self._record(index, T_world_cur)
         return TrackedFrame(
@@ -346,7 +350,7 @@ class Tracker:
         return np.concatenate(pts), np.concatenate([c for _, (_, c) in items])
 
     def _first_frame(self, index: int, timestamp: float, gray: np.ndarray, depth: np.ndarray,
-                     colour: np.ndarray | None) -> TrackedFrame:
+                     colour: np.ndarray | None, depth_error: np.ndarray | None) -> TrackedFrame:
         T = np.eye(4)
         if self.graph is not None:
             self.graph.add_pose(index, T)
@@ -354,7 +358,7 @@ class Tracker:
         scale = self._metric_scale(depth)
         if scale is None:
             scale = 1.0
-        T = self._push_keyframe(index, gray, depth, colour, T, scale)
+        T = self._push_keyframe(index, gray, depth, colour, T, scale, depth_error)
         self._record(index, T)
         return TrackedFrame(
             index=index, timestamp=float(timestamp), T_world_cam=T, is_keyframe=True, keyframe_index=index,
@@ -451,7 +455,8 @@ class Tracker:
         )
 
     def _new_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, colour: np.ndarray | None,
-                      T_world_cur: np.ndarray, prev: _Keyframe) -> tuple[float, np.ndarray]:
+                      T_world_cur: np.ndarray, prev: _Keyframe,
+                      depth_error: np.ndarray | None) -> tuple[float, np.ndarray]:
         """The new keyframe's depth scale and its pose (refined by the mapper, if any)."""
         scale = self._metric_scale(depth)
         if scale is None and self.config.keyframe_scale == "source":
@@ -465,7 +470,7 @@ class Tracker:
             logger.warning("keyframe %d: too little overlap to align the depth scale; reusing %.4g",
                            index, self._last_scale)
             scale = self._last_scale
-        return scale, self._push_keyframe(index, gray, depth, colour, T_world_cur, scale)
+        return scale, self._push_keyframe(index, gray, depth, colour, T_world_cur, scale, depth_error)
 
     def _metric_scale(self, depth: np.ndarray) -> float | None:
         if self.config.camera_height is None:
@@ -477,7 +482,7 @@ class Tracker:
         return self.config.camera_height / plane.height
 
     def _push_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, colour: np.ndarray | None,
-                       T_world_cam: np.ndarray, scale: float) -> np.ndarray:
+                       T_world_cam: np.ndarray, scale: float, depth_error: np.ndarray | None) -> np.ndarray:
         """Make the frame a keyframe (through the mapper, if any); returns its pose."""
         d = np.asarray(depth, dtype=np.float32)
         d = np.where(np.isfinite(d) & (d > 0), d * np.float32(scale), 0.0).astype(np.float32)
@@ -488,7 +493,7 @@ class Tracker:
         median = float(np.median(d[valid])) if np.any(valid) else 1.0
         self._keyframes.append(_Keyframe(
             index=index, T_world_cam=T_world_cam, depth=d, median_depth=median,
-            reference=DvoReference(gray, d, self.K, self._dvo),
+            reference=DvoReference(gray, d, self.K, self._dvo, depth_error=depth_error),
         ))
         self._map[index] = self._subsample_points(gray, d, colour)
         while len(self._map) > max(1, self.config.map_keyframes):

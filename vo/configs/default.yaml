@@ -22,6 +22,7 @@ depth:  # the depth source.
     speckle_range: 2  # disparity variation (pixels) allowed inside a connected blob.
     min_disparity_px: 1.0  # disparities below this (far points, unreliable depth) are invalid.
   prefetch: true  # read the next frame and predict its depth in a worker thread while the current one is tracked (same results, one frame read ahead; ``timings_s`` then gives the worker's read and depth seconds and, as ``wait``, the time the loop waited for it).
+  mirror_confidence: false  # a network also predicts the left-right mirrored image (one batch of two) and gives, per pixel, how far the two predictions disagree (|log d - log d_mirrored|, 5x5 median) as its relative depth error, which DVO adds in quadrature to ``tracking.dvo.depth_relative_error``: a wall filling the view, which the network gets wrong, is where it disagrees with itself. Measured (docs/mapping.md): long drive 07 t_err 4.12 -> 2.27 %, seventeen unseen 600-frame worlds x0.96, elsewhere within the noise, at 11-14 % of the frame rate; so off by default. No effect on gt or stereo.
 tracking:  # keyframes, motion model, scale (``vo.tracking.TrackingConfig``).
   dvo:  # solver settings.
     levels: 5  # pyramid levels (5 at 416x128 goes down to 26x8); fewer are used if the image is too small for them (a level needs at least ``min_level_size`` pixels per side).

@@ -32,10 +32,13 @@ def make_depth_source(
     threads: int = 0,
     stereo: StereoConfig | None = None,
     default_model: Path | None = None,
+    mirror_confidence: bool = False,
 ) -> DepthSource:
     """The depth source named by ``spec``: ``model``, ``gt``, ``stereo`` or a path to an ``.onnx`` file.
 
     ``model`` loads ``default_model`` (None: :data:`DEFAULT_MODEL_PATH`, looked up at call time).
+    ``mirror_confidence`` makes a network also estimate its error (``OnnxDepthSource``); the
+    other sources ignore it.
 
     Raises:
         ModelError: the model file is missing or unusable (for ``model``: the default one is not installed).
@@ -52,9 +55,9 @@ def make_depth_source(
                 f"{default_model}: the default depth model is not installed; "
                 "use --depth stereo, --depth gt or --depth PATH.onnx"
             )
-        return OnnxDepthSource(default_model, threads=threads)
+        return OnnxDepthSource(default_model, threads=threads, mirror_confidence=mirror_confidence)
     if spec.lower().endswith(".onnx"):
-        return OnnxDepthSource(spec, threads=threads)
+        return OnnxDepthSource(spec, threads=threads, mirror_confidence=mirror_confidence)
     raise ConfigError(f"unknown depth source {spec!r}: use model, gt, stereo or a path to an .onnx file")
 
 

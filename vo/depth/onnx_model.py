@@ -78,13 +78,19 @@ class OnnxDepthSource:
     Args:
         path: the ``.onnx`` file.
         threads: onnxruntime intra-op threads; 0 lets onnxruntime choose (all cores).
+        mirror_confidence: also run the network on the left-right mirrored image (one batch of
+            two) and give, as :attr:`DepthMap.relative_error`, how far the two predictions
+            disagree: ``|log d - log mirror(d_mirrored)|``, 5x5 median. A network that is sure of a
+            scene predicts it the same either way round; where it guesses (a wall filling the
+            view, a texture it never saw) the two differ.
     """
 
     needs_gt_depth = False
     needs_stereo = False
 
-    def __init__(self, path: str | os.PathLike, *, threads: int = 0) -> None:
+    def __init__(self, path: str | os.PathLike, *, threads: int = 0, mirror_confidence: bool = False) -> None:
         self.path = Path(path)
+        self.mirror_confidence = mirror_confidence
         self.name = str(self.path)
         if not self.path.is_file():
             raise ModelError(f"{self.path}: depth model file not found")
@@ -119,13 +125,17 @@ class OnnxDepthSource:
         """(width, height) the network runs at."""
         return self.metadata.input_width, self.metadata.input_height
 
-    def inverse_depth(self, rgb: np.ndarray) -> np.ndarray:
-        """Raw network output (H_in, W_in) float32 for an RGB uint8 image already at ``input_size``."""
-        chw = rgb.transpose(2, 0, 1).astype(np.float32)
-        x = ((chw - self._mean) * self._inv_std)[None]
+    def inverse_depth(self, rgb: np.ndarray, *, mirrored: bool = False) -> np.ndarray:
+        """Raw network output (H_in, W_in) float32 for an RGB uint8 image already at ``input_size``;
+        with ``mirrored`` (2, H_in, W_in): of the image and of its mirror image, mirrored back."""
+        chw = (rgb.transpose(2, 0, 1).astype(np.float32) - self._mean) * self._inv_std
+        x = np.stack([chw, chw[:, :, ::-1]]) if mirrored else chw[None]
         (inv,) = self.session.run([OUTPUT_NAME], {INPUT_NAME: x})
-        if inv.ndim != 4 or inv.shape[:2] != (1, 1) or inv.shape[2:] != rgb.shape[:2]:
-            raise ModelError(f"{self.path}: output {OUTPUT_NAME} has shape {inv.shape}, expected (1, 1, {rgb.shape[0]}, {rgb.shape[1]})")
+        if inv.ndim != 4 or inv.shape[:2] != (len(x), 1) or inv.shape[2:] != rgb.shape[:2]:
+            raise ModelError(f"{self.path}: output {OUTPUT_NAME} has shape {inv.shape}, expected "
+                             f"({len(x)}, 1, {rgb.shape[0]}, {rgb.shape[1]})")
+        if mirrored:
+            return np.stack([inv[0, 0], inv[1, 0, :, ::-1]])
         return inv[0, 0]
 
     def predict(self, frame: Frame) -> DepthMap:
@@ -134,9 +144,25 @@ class OnnxDepthSource:
         if frame.size != size:
             shrink = size[0] < frame.size[0]
             rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-        inv = self.inverse_depth(rgb)
+        error = None
+        if self.mirror_confidence:
+            inv, inv_mirror = self.inverse_depth(rgb, mirrored=True)
+            error = _disagreement(inv, inv_mirror)
+        else:
+            inv = self.inverse_depth(rgb)
         if frame.size != size:
             inv = cv2.resize(inv, frame.size, interpolation=cv2.INTER_LINEAR)
+            if error is not None:
+                error = cv2.resize(error, frame.size, interpolation=cv2.INTER_LINEAR)
         with np.errstate(divide="ignore", invalid="ignore"):
             depth = np.where(inv > 0, 1.0 / inv, 0.0).astype(np.float32)
-        return DepthMap.from_depth(depth, metric=False)
+        return DepthMap.from_depth(depth, metric=False, relative_error=error)
+
+
+def _disagreement(inv: np.ndarray, inv_mirror: np.ndarray) -> np.ndarray:
+    """``|log inv - log inv_mirror|`` (0 where either is not positive), 5x5 median: one pixel's
+    disagreement is noise, a region's is the network not knowing its depth."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.abs(np.log(inv) - np.log(inv_mirror)).astype(np.float32)
+    u[~np.isfinite(u)] = 0.0
+    return cv2.medianBlur(u, 5)

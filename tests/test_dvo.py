@@ -276,19 +276,21 @@ def test_a_depth_error_map_adds_to_the_constant_error(world, reference_view) -> 
     plain = DvoReference(gray, depth, K_416, config)
     zeros = DvoReference(gray, depth, K_416, config, depth_error=np.zeros_like(depth))
     forward = se3_inverse(se3_exp([0.0, 0.0, 0.0, 0.1, 0.0, 1.0]))
+    maps = image_pyramid(error_map, mapped.num_levels)
     for level in range(mapped.num_levels):
         lvl = mapped.levels[level]
         n = lvl.count
+        u = np.rint(lvl.points[0, :n] * lvl.fx + lvl.cx).astype(int)
+        v = np.rint(lvl.points[1, :n] * lvl.fy + lvl.cy).astype(int)
         flow = forward[:3, 3].astype(np.float32) @ lvl.jacobian_t[3:6, :n]
-        expected = 1.0 / (1.0 + (np.hypot(lvl.depth_error[:n], 0.3) * flow / 5.0) ** 2)
+        expected = 1.0 / (1.0 + (np.hypot(maps[level][v, u], 0.3) * flow / 5.0) ** 2)
         assert mapped._depth_weight(lvl, forward)[0][:n] == pytest.approx(expected, rel=1e-5)
-        assert np.all(lvl.depth_error[:n] >= 0) and np.all(lvl.depth_error[:n] <= 1)
         np.testing.assert_allclose(zeros._depth_weight(zeros.levels[level], forward)[0],
                                    plain._depth_weight(plain.levels[level], forward)[0], rtol=1e-6)
     assert mapped._depth_weight(mapped.levels[0], forward)[0][: mapped.levels[0].count].mean() < \
         plain._depth_weight(plain.levels[0], forward)[0][: plain.levels[0].count].mean()
     exact = DvoReference(gray, depth, K_416, DvoConfig(depth_relative_error=0.0), depth_error=error_map)
-    assert exact.levels[0].depth_error is None and exact._depth_weight(exact.levels[0], forward) is None
+    assert exact.levels[0].depth_error_scale is None and exact._depth_weight(exact.levels[0], forward) is None
     with pytest.raises(ValueError, match="depth error has shape"):
         DvoReference(gray, depth, K_416, config, depth_error=error_map[:-1])
 

@@ -181,7 +181,9 @@ class _Level:
     intensity: np.ndarray = field(repr=False)  # (Np,) float32 reference intensity
     jacobian_t: np.ndarray = field(repr=False)  # (6, Np) float32 d r / d xi, rows (omega, v)
     mean_inv_depth: float
-    depth_error: np.ndarray | None = field(default=None, repr=False)  # (Np,) the source's relative error, 0 for padding
+    # (Np,) hypot(source's relative depth error, depth_relative_error) / depth_noise_scale, where the
+    # source gave an error map; 0 for padding
+    depth_error_scale: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -265,14 +267,15 @@ def _build_level(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, config: Dvo
     jac_t[5, :n] = -(ix * x + iy * y) * r
     intensity = np.zeros(n_pad, np.float32)
     intensity[:n] = gray.ravel()[full]
-    error = None
+    error_scale = None
     if depth_error is not None:
-        error = np.zeros(n_pad, np.float32)
-        error[:n] = depth_error.ravel()[full]
+        error_scale = np.zeros(n_pad, np.float32)
+        error_scale[:n] = np.hypot(depth_error.ravel()[full], np.float32(config.depth_relative_error))
+        error_scale[:n] *= np.float32(1.0 / config.depth_noise_scale)
     return _Level(
         fx=fx, fy=fy, cx=cx, cy=cy, width=W, height=H, count=n, points=points, inv_depth=rho,
         intensity=intensity, jacobian_t=jac_t, mean_inv_depth=float(r.mean()) if n else 0.0,
-        depth_error=error,
+        depth_error_scale=error_scale,
     )
 
 
@@ -426,10 +429,10 @@ class DvoReference:
         if eps <= 0:
             return None
         s = np.asarray(T[:3, 3], dtype=np.float32) @ lvl.jacobian_t[3:6]
-        if lvl.depth_error is None:
+        if lvl.depth_error_scale is None:
             s *= np.float32(eps / self.config.depth_noise_scale)
         else:
-            s *= np.hypot(lvl.depth_error, np.float32(eps)) * np.float32(1.0 / self.config.depth_noise_scale)
+            s *= lvl.depth_error_scale
         s *= s
         s += np.float32(1.0)
         w = np.reciprocal(s, out=s)

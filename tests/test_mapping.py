@@ -6,6 +6,7 @@ agree between views), keyframes 1.6 m apart along a gently turning drive.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from dvo_scene import K_416, PlaneWorld, forward_trajectory
@@ -14,7 +15,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 from vo.geometry import rotation_angle_deg, se3_exp, se3_inverse
 from vo.mapping import BAConfig, LocalMapper
 from vo.mapping.photometric import Observations, evaluate
-from vo.mapping.points import image_gradients
+from vo.mapping.points import image_gradients, select_points
 from vo.mapping.solver import BLOCK, photometric_equations, solve_dense, solve_schur
 
 FRAMES = (0, 2, 4, 6, 8, 10)
@@ -55,6 +56,26 @@ def _pose_errors(mapper: LocalMapper, gt: np.ndarray) -> list[tuple[float, float
         out.append((float(np.linalg.norm(E[:3, 3])), float(np.linalg.norm(gt[k.index][:3, 3] - gt[FRAMES[0]][:3, 3])),
                     rotation_angle_deg(E)))
     return out
+
+
+def test_points_stay_spread_when_the_first_cells_are_not_enough() -> None:
+    """More points than the 16x16 cells give: every first cell keeps its point and the strongest
+    of the finer cells fill the rest. Trimming every candidate by strength alone (the bug this
+    guards) put them on the strongest texture: here a left quarter with 8x the contrast. At the
+    default share (1500 points over 7 keyframes, 214 each) real frames had them in about 72 of the
+    208 first cells; the fix lowered the model's ATE on unseen drives (docs/mapping.md)."""
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.uniform(0, 255, (128, 416)).astype(np.float32), (0, 0), 1.5)
+    image[:, :104] = 128 + 8.0 * (image[:, :104] - 128)
+    gx, gy = image_gradients(image)
+    valid = np.ones(image.shape, bool)
+    u, v = select_points(gx, gy, valid, 150)
+    assert len({(a // 16, b // 16) for a, b in zip(u, v)}) == 150  # fewer than the cells: one per cell
+    u, v = select_points(gx, gy, valid, 300)
+    assert len(set(zip(u.tolist(), v.tolist()))) == 300
+    cells = {(a // 16, b // 16) for a, b in zip(u, v)}
+    assert len(cells) == 26 * 8, len(cells)  # every first cell at 416x128 (by strength alone: 69)
+    assert np.mean(u < 104) < 0.6, np.mean(u < 104)  # 0.48: its quarter of the cells and the fill (0.88)
 
 
 def test_jacobians_match_finite_differences() -> None:
@@ -366,18 +387,19 @@ def test_ba_with_exact_depth_stays_close_to_the_front_end(synth_root) -> None:
 
 def test_with_the_model_ba_lowers_the_front_ends_ate_on_an_unseen_drive(tmp_path_factory) -> None:
     """The issue's end-to-end check with the shipped model: ATE with BA against without. The
-    issue asks for at most half; that is not met. On vo-synth world 25 (varied look, exposure
-    changes, a moving car; a turn of 4.3 deg a frame from frame 20 on; never used to tune
-    anything), the whole 600-frame drive, every frame tracked by DVO in both, ATE after Sim(3):
-    measured 2026-12-24 (2-core AMD EPYC, AVX2) with DVO weighing each pixel by its depth error
-    (``tracking.dvo.depth_relative_error``): front end alone 5.61 m, with the adjustment 4.48 m
-    (x0.80). Before that weighting the front end gave 7.57 m and the adjustment 4.42 m (x0.58):
-    the weighting took most of what the adjustment added on this drive. Before the front end
-    re-tracked a frame whose photometric error jumps (``tracking.retry_error_ratio``) it lost 47
-    degrees of heading in that turn (8.42 m) and the adjustment, which recovered it, gave x0.45:
-    that "half" came from a front-end failure. The bound asserted is what the measurement
-    supports with room for last-digit changes (a broken or disabled adjustment gives x1 or
-    worse)."""
+    issue asks for at most half. On vo-synth world 25 (varied look, exposure changes, a moving
+    car; a turn of 4.3 deg a frame from frame 20 on; never used to tune anything), the whole
+    600-frame drive, every frame tracked by DVO in both, ATE after Sim(3), measured 2026-12-24 on
+    a 2-core AMD EPYC with AVX-512: front end alone 5.64 m, with the adjustment 2.83 m (x0.50, the
+    issue's half to the second digit) since its points stay spread over the image
+    (``test_points_stay_spread_when_the_first_cells_are_not_enough``); 4.67 m (x0.83) before, when
+    they crowded onto the strongest edges and most were dropped as outliers at once. Earlier
+    measurements on an AVX2 machine: 5.61 / 4.48 m (x0.80) with DVO weighing each pixel by its
+    depth error, 7.57 / 4.42 m (x0.58) before that weighting, which took most of what the
+    adjustment added on this drive; and x0.45 when the front end still lost 47 degrees of heading
+    in that turn, a "half" that came from a front-end failure. The bound asserted leaves room for
+    last-digit and machine changes (the adjustment moves by up to 40 % with them) and fails the
+    crowded selection (x0.83) as well as a broken or disabled adjustment (x1 or worse)."""
     from vo.config import load_config
     from vo.data.kitti import KittiOdometrySequence
     from vo.data.synth import ensure_sequence
@@ -399,7 +421,7 @@ def test_with_the_model_ba_lowers_the_front_ends_ate_on_an_unseen_drive(tmp_path
         print(f"ba.enabled={enabled}: ATE[sim3] {ate:.3f} m, {failed} of 600 frames not tracked by DVO")
     (ate_off, failed_off), (ate_ba, failed_ba) = results["false"], results["true"]
     assert failed_off <= 5 and failed_ba <= 5  # both tracked through: the ATE compares two trajectories
-    assert ate_ba <= 0.9 * ate_off
+    assert ate_ba <= 0.75 * ate_off
 
 
 def test_the_marginal_prior_is_the_leaving_keyframes_information(window) -> None:

@@ -68,7 +68,7 @@ graph:  # pose-graph smoothing (``vo.graph.GraphConfig``).
 ba:  # the local photometric bundle adjustment over the keyframe window (``vo.mapping.BAConfig``; docs/mapping.md).
   enabled: true  # run it at every new keyframe: refined keyframe poses and depth go to the front end and a relative pose to the graph (false: the front end alone). On twelve unseen 600-frame worlds it lowers the shipped model's t_err on ten and the ATE on eleven, and the long drives' t_err on all eleven (docs/mapping.md).
   window: 7  # keyframes in the window; the oldest is held fixed (gauge and scale).
-  points: 1500  # active points in the whole window (each keyframe hosts points / window).
+  points: 1500  # active points in the whole window (each keyframe hosts points / window: the strongest pixel of each 16x16 cell first, then the strongest of finer cells for the rest).
   prior_weight: 10000.0  # weight of a network's inverse depth as a prior on each point, per unit of relative inverse-depth error squared, in intensity^2 (1e4: a 1 % error costs like a 1.4-level residual).
   prior_weight_metric: 1000000.0  # the same for metric depth (ground truth, stereo), usually better than a few keyframes triangulate (1e3 gave 3x the front end's ATE with exact depth on a synthetic world, 1e6 0.7x).
   scale_weight: 1000000.0  # with prior_scale free: weight of (s_k - s_k-1)^2 between consecutive keyframes' prior scales (intensity^2 per unit^2).

@@ -18,7 +18,9 @@ class BAConfig:
             (docs/mapping.md, "Holding pitch and roll"), and the long drives' t_err on all
             eleven.
         window: keyframes in the window (the oldest one is held fixed: it sets the gauge).
-        points: active points in the whole window; each keyframe hosts ``points / window``.
+        points: active points in the whole window; each keyframe hosts ``points / window``, one
+            per 16x16 cell first and the strongest of finer cells for the rest
+            (:func:`vo.mapping.points.select_points`).
         prior_weight: weight of a relative-unit depth source's (a network's) inverse depth as a
             prior on each point, per unit of relative inverse-depth error squared, in the
             photometric residuals' units (intensity^2): 1e4 means a 1 % depth error costs as much

@@ -31,7 +31,10 @@ def select_points(gx: np.ndarray, gy: np.ndarray, valid: np.ndarray, count: int,
 
     The strongest valid pixel of each ``block`` x ``block`` cell whose gradient beats the cell's
     median by ``min_gradient`` is taken (DSO's region-adaptive threshold), then cells of half the
-    size, and so on, until ``count`` is reached; of more candidates, the strongest are kept.
+    size, and so on, until ``count`` is reached. Of more candidates, those of the larger cells are
+    kept first and the last cell size's strongest fill the rest: trimming by strength alone would
+    let the strongest edges take every place once the first cells are not enough (at 416x128, 214
+    points then sat in about 72 of the 208 first cells, against one per cell for 150).
 
     Args:
         gx, gy: (H, W) image gradients.
@@ -46,7 +49,8 @@ def select_points(gx: np.ndarray, gy: np.ndarray, valid: np.ndarray, count: int,
     usable[:BORDER] = usable[-BORDER:] = False
     usable[:, :BORDER] = usable[:, -BORDER:] = False
     chosen = np.zeros((H, W), dtype=bool)
-    size = block
+    rank = np.zeros((H, W), dtype=np.int32)  # the pass that chose a pixel (0: the largest cells)
+    size, level = block, 0
     while size >= 2 and chosen.sum() < count:
         rows, cols = H // size, W // size
         m = mag[: rows * size, : cols * size].reshape(rows, size, cols, size).transpose(0, 2, 1, 3)
@@ -61,10 +65,12 @@ def select_points(gx: np.ndarray, gy: np.ndarray, valid: np.ndarray, count: int,
         v = r * size + best[r, c] // size
         u = c * size + best[r, c] % size
         chosen[v, u] = True
+        rank[v, u] = level
         size //= 2
+        level += 1
     v, u = np.nonzero(chosen)
     if len(u) > count:
-        keep = np.argsort(-mag[v, u], kind="stable")[:count]
+        keep = np.lexsort((-mag[v, u], rank[v, u]))[:count]
         keep.sort()
         u, v = u[keep], v[keep]
     return u.astype(np.int32), v.astype(np.int32)

@@ -70,10 +70,10 @@ def test_points_stay_spread_when_the_first_cells_are_not_enough() -> None:
     gx, gy = image_gradients(image)
     valid = np.ones(image.shape, bool)
     u, v = select_points(gx, gy, valid, 150)
-    assert len({(a // 16, b // 16) for a, b in zip(u, v)}) == 150  # fewer than the cells: one per cell
+    assert len({(a // 16, b // 16) for a, b in zip(u, v, strict=True)}) == 150  # fewer than the cells: one per cell
     u, v = select_points(gx, gy, valid, 300)
-    assert len(set(zip(u.tolist(), v.tolist()))) == 300
-    cells = {(a // 16, b // 16) for a, b in zip(u, v)}
+    assert len(set(zip(u.tolist(), v.tolist(), strict=True))) == 300
+    cells = {(a // 16, b // 16) for a, b in zip(u, v, strict=True)}
     assert len(cells) == 26 * 8, len(cells)  # every first cell at 416x128 (by strength alone: 69)
     assert np.mean(u < 104) < 0.6, np.mean(u < 104)  # 0.48: its quarter of the cells and the fill (0.88)
 

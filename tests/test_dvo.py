@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from conftest import shared_path
@@ -70,6 +71,37 @@ def test_initial_pose_is_used(world, reference_view):
     assert from_gt.success and from_identity.success
     assert pose_errors(from_gt.T_cur_ref, gt)[0] < 0.01 * 1.5
     assert from_gt.iterations < from_identity.iterations
+
+
+def test_a_good_guess_survives_coarse_levels_that_prefer_another_minimum() -> None:
+    """A sharp turn of an unseen vo-synth world (26, frames 419 -> 422: 1.9 m forward, 7 deg of
+    yaw) with its exact depth and a car that drives with the camera: the 26x8 and 52x16 levels
+    (69 and 317 pixels, the car a large part of them) prefer a 1.2 m sideways slide to the true
+    motion, and the finer levels cannot climb back out of it. Each level compares the coarser
+    levels' pose with the initial guess and starts from the one it prefers (``recheck_guess``):
+    from a guess 11-22 cm and 0.26-0.46 deg off, the truth; without it, 2.2 m off."""
+    from vo.data.synth.render import Renderer
+    from vo.data.synth.writer import BASELINE_M, make_params, sequence_look, sequence_world, synth_intrinsics
+
+    params = make_params("26", frames=600, look="varied", moving_object=True)
+    T, world = sequence_world(params)
+    K = synth_intrinsics(416, 128)
+    renderer = Renderer(world, K, 416, 128, BASELINE_M, look=sequence_look(params))
+    ref, cur = (renderer.render(T[i], frame=i, T_world_mover=world.T_world_mover[i]) for i in (419, 422))
+    ref_gray, cur_gray = (cv2.cvtColor(f.left, cv2.COLOR_RGB2GRAY) for f in (ref, cur))
+    truth = se3_inverse(T[422]) @ T[419]
+    baseline = np.linalg.norm(truth[:3, 3])
+    checked = DvoReference(ref_gray, ref.depth_left, K, DvoConfig(depth_relative_error=0.0, recheck_guess=True))
+    unchecked = DvoReference(ref_gray, ref.depth_left, K, DvoConfig(depth_relative_error=0.0, recheck_guess=False))
+    for offset in ([0.002, 0.004, 0.0, 0.05, 0.02, 0.1], [-0.003, -0.005, 0.001, -0.05, 0.0, -0.15],
+                   [0.0, 0.008, 0.0, 0.1, 0.0, 0.2]):
+        guess = se3_exp(offset) @ truth
+        result = checked.track(cur_gray, guess)
+        t_err, r_err = pose_errors(result.T_cur_ref, truth)
+        assert result.success
+        assert t_err < 0.01 * baseline and r_err < 0.05
+        t_off, _ = pose_errors(unchecked.track(cur_gray, guess).T_cur_ref, truth)
+        assert t_off > 0.5 * baseline  # the scene does what the docstring says
 
 
 @pytest.mark.shared

@@ -49,7 +49,15 @@ import cv2
 import numpy as np
 
 from vo.errors import ConfigError
-from vo.geometry import depth_pyramid, image_pyramid, orthonormalize, pyramid_intrinsics, se3_exp
+from vo.geometry import (
+    depth_pyramid,
+    image_pyramid,
+    orthonormalize,
+    pyramid_intrinsics,
+    se3_exp,
+    se3_inverse,
+    se3_log,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -107,6 +115,17 @@ class DvoConfig:
         depth_noise_scale: the photometric noise, in intensity units, that the depth's intensity
             error is weighed against (only the ratio ``depth_relative_error /
             depth_noise_scale`` matters).
+        recheck_guess: a level after the first one solved starts from whichever of the coarser
+            levels' pose and the initial guess its cost prefers, when the coarser levels moved
+            the guess by more than one pixel of the coarsest level solved (16 pixels at full size
+            with 5 levels). The coarsest levels (26x8 and 52x16 pixels at 416x128) widen the
+            basin, but with so few pixels they can prefer a wrong minimum, a sideways slide for a
+            forward motion in a sharp turn, most of all when a moving object fills much of them;
+            the finer levels then start in its basin and stay there, though a good guess (the
+            motion model's) was at hand. Smaller moves are refinements inside one basin and are
+            kept: without the gate, going back to the guess on every small disagreement made
+            30 %-noisy depth track worse (tuning worlds 10-12, front end: ATE x1.1-1.9). Costs two cost
+            evaluations at a level where it compares.
     """
 
     levels: int = 5
@@ -123,6 +142,7 @@ class DvoConfig:
     max_depth_gradient: float = 0.05
     depth_relative_error: float = 0.3
     depth_noise_scale: float = 10.0
+    recheck_guess: bool = True
 
     def __post_init__(self) -> None:
         if not self.depth_relative_error >= 0:
@@ -341,6 +361,7 @@ class DvoReference:
         T[:3, :3] = orthonormalize(T[:3, :3])
         iterations = 0
         final: _Evaluation | None = None
+        first_level: int | None = None
         for level in range(self.num_levels - 1, finest_level - 1, -1):
             lvl = self.levels[level]
             if lvl.count < cfg.min_pixels:
@@ -352,8 +373,17 @@ class DvoReference:
             metric = np.array([1.0, 1.0, 1.0, lvl.mean_inv_depth, lvl.mean_inv_depth, lvl.mean_inv_depth])
             previous: np.ndarray | None = None
             depth_weight = self._depth_weight(lvl, T0)
+            if first_level is None:
+                first_level = level
+            start = None
+            if cfg.recheck_guess:  # gate: one pixel of the coarsest level solved, in this level's pixels
+                start = self._better_start(lvl, images[level], T, T0, depth_weight, min_valid,
+                                           2.0 ** (first_level - level))
             for it in range(cfg.max_iterations + 1):
-                ev = self._evaluate(lvl, images[level], T, depth_weight)
+                if start is not None:
+                    T, ev, start = start[0], start[1], None
+                else:
+                    ev = self._evaluate(lvl, images[level], T, depth_weight)
                 if ev.valid < min_valid or (best is not None and ev.cost > best.cost):
                     T = best_T
                     break
@@ -374,6 +404,24 @@ class DvoReference:
             if level == finest_level:
                 final = best
         return self._result(self.levels[finest_level], T0, T, final, iterations)
+
+    def _better_start(self, lvl: _Level, image: np.ndarray, T: np.ndarray, T0: np.ndarray,
+                      depth_weight: tuple[np.ndarray, np.ndarray] | None, min_valid: float,
+                      min_shift: float) -> tuple[np.ndarray, _Evaluation] | None:
+        """Of the pose the coarser levels reached and the initial guess, the one this level's cost
+        prefers, with its evaluation; None (go on from ``T``) when the coarser levels moved the
+        guess by less than ``min_shift`` of this level's pixels (the parallax angle of the move
+        times the focal length, as in the convergence test): then both lie in one basin, and
+        going back to the guess would only throw away what the coarser levels refined."""
+        xi = se3_log(se3_inverse(T0) @ T)
+        moved = max(np.linalg.norm(xi[:3]), np.linalg.norm(xi[3:]) * lvl.mean_inv_depth) * max(lvl.fx, lvl.fy)
+        if moved < min_shift:
+            return None
+        ev = self._evaluate(lvl, image, T, depth_weight)
+        ev0 = self._evaluate(lvl, image, T0, depth_weight)
+        if ev0.valid >= min_valid and (ev.valid < min_valid or ev0.cost < ev.cost):
+            return T0, ev0
+        return T, ev
 
     def _evaluate(self, lvl: _Level, image: np.ndarray, T: np.ndarray,
                   depth_weight: tuple[np.ndarray, np.ndarray] | None = None) -> _Evaluation:

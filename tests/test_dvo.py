@@ -77,9 +77,10 @@ def test_a_good_guess_survives_coarse_levels_that_prefer_another_minimum() -> No
     """A sharp turn of an unseen vo-synth world (26, frames 419 -> 422: 1.9 m forward, 7 deg of
     yaw) with its exact depth and a car that drives with the camera: the 26x8 and 52x16 levels
     (69 and 317 pixels, the car a large part of them) prefer a 1.2 m sideways slide to the true
-    motion, and the finer levels cannot climb back out of it. Each level compares the coarser
-    levels' pose with the initial guess and starts from the one it prefers (``recheck_guess``):
-    from a guess 11-22 cm and 0.26-0.46 deg off, the truth; without it, 2.2 m off."""
+    motion, and the finer levels cannot climb back out of it. A level whose coarser levels moved
+    the guess by more than a pixel of the coarsest level compares their pose with the guess and
+    starts from the one it prefers (``recheck_guess``): from a guess 11-22 cm and 0.26-0.46 deg
+    off, the truth; without it, 2.2 m off."""
     from vo.data.synth.render import Renderer
     from vo.data.synth.writer import BASELINE_M, make_params, sequence_look, sequence_world, synth_intrinsics
 

@@ -124,8 +124,9 @@ class DvoConfig:
             the finer levels then start in its basin and stay there, though a good guess (the
             motion model's) was at hand. Smaller moves are refinements inside one basin and are
             kept: without the gate, going back to the guess on every small disagreement made
-            30 %-noisy depth track worse (tuning worlds 10-12, front end: ATE x1.1-1.9). Costs two cost
-            evaluations at a level where it compares.
+            30 %-noisy depth track worse (tuning worlds 10-12, front end: ATE x1.1-1.9). Costs
+            one cost evaluation more at a level where it compares (the chosen start's evaluation
+            is the level's first); nothing measurable in the frame rate.
     """
 
     levels: int = 5

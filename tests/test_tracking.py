@@ -27,9 +27,9 @@ def sequence(world: PlaneWorld) -> tuple[np.ndarray, list[tuple[np.ndarray, np.n
     return gt, [world.render(T, supersample=1) for T in gt]
 
 
-def _run(frames, config=None, depth_scales=None, replace=None, mapper=None):
+def _run(frames, config=None, depth_scales=None, replace=None, mapper=None, metric=False):
     """Track rendered frames with their exact depth (as ``--depth gt``: DVO takes it as exact)."""
-    tracker = Tracker(K_416, config or TrackingConfig(), mapper=mapper, exact_depth=True)
+    tracker = Tracker(K_416, config or TrackingConfig(), mapper=mapper, exact_depth=True, metric_depth=metric)
     out = []
     for i, (image, depth) in enumerate(frames):
         if replace is not None and i in replace:
@@ -237,6 +237,53 @@ def test_source_scale_does_not_drift_with_distance_dependent_depth_error(sequenc
         if mode == "source":
             assert scales == [1.0] * len(scales)
     assert errors["source"] < 0.5 * errors["align"]
+
+
+@pytest.mark.parametrize(("ratio", "metric"), [(1.5, False), (None, False), (1.5, True)])
+def test_a_frame_whose_depth_has_the_wrong_unit_does_not_become_a_keyframe(sequence, ratio, metric):
+    """Frames 6-9 arrive with depth 2.5x too near, as a network gives a wall filling the view
+    (``unit_outlier_ratio``). None of them becomes a keyframe: tracking stays on the keyframe
+    before, and the next keyframe comes at frame 10, so the trajectory keeps its scale. Without
+    the check they become keyframes and the frames after them come out 2.5x short; a metric
+    source is never checked."""
+    gt, frames = sequence
+    scales = np.ones(FRAMES)
+    scales[6:10] = 0.4
+    _, out, est = _run(frames, config=TrackingConfig(unit_outlier_ratio=ratio), depth_scales=scales, metric=metric)
+    ate = ate_rmse(est, gt, with_scale=False)[0]
+    if ratio is None or metric:
+        assert not any(f.unit_outlier for f in out)
+        assert any(f.is_keyframe for f in out[6:10])
+        assert ate > 0.02 * _path_length(gt)
+        return
+    assert not any(f.is_keyframe for f in out[6:10]) and out[10].is_keyframe
+    assert [i for i, f in enumerate(out) if f.unit_outlier] == list(range(6, 10))
+    assert all(f.dvo_ok for f in out)
+    assert all(f.scale == 1.0 for f in out if f.is_keyframe)
+    assert ate < 0.005 * _path_length(gt)
+
+
+def test_the_unit_check_gives_way_after_unit_outlier_frames(sequence):
+    """From frame 4 on every depth is 2.5x too near: perhaps it was the keyframe's that was
+    wrong. After ``unit_outlier_frames`` (2) frames kept back the next due frame becomes a
+    keyframe at the source's unit, and tracking goes on at that unit."""
+    _, frames = sequence
+    scales = np.where(np.arange(FRAMES) >= 4, 0.4, 1.0)
+    _, out, _ = _run(frames, config=TrackingConfig(unit_outlier_frames=2), depth_scales=scales)
+    outliers = [i for i, f in enumerate(out) if f.unit_outlier]
+    assert len(outliers) == 2 and outliers[0] >= 4
+    after = [i for i, f in enumerate(out) if f.is_keyframe and i > outliers[-1]]
+    assert after and after[0] == outliers[-1] + 1 and out[after[0]].scale == 1.0
+    assert not any(f.unit_outlier for f in out[after[0]:])
+    assert all(f.dvo_ok for f in out)
+
+
+def test_unit_outlier_ratio_must_be_above_one():
+    with pytest.raises(ConfigError, match="unit_outlier_ratio must be above 1"):
+        TrackingConfig(unit_outlier_ratio=0.8)
+    with pytest.raises(ConfigError, match="unit_outlier_frames must be 0 or more"):
+        TrackingConfig(unit_outlier_frames=-1)
+    assert TrackingConfig(unit_outlier_ratio=None).unit_outlier_ratio is None
 
 
 @pytest.mark.parametrize(("sigma", "metric"), [(5.0, False), (None, False), (5.0, True)])

@@ -147,7 +147,7 @@ class _TimedMapper:
 _FRAME_DTYPE = np.dtype([
     ("index", np.int64), ("timestamp", np.float64), ("keyframe", np.bool_), ("dvo_ok", np.bool_),
     ("scale", np.float64), ("in_view", np.float64), ("photometric_error", np.float64), ("dropped", np.bool_),
-    ("from_rest", np.bool_),
+    ("from_rest", np.bool_), ("unit_outlier", np.bool_),
 ])
 
 
@@ -156,7 +156,7 @@ class FrameLog:
 
     Columns (``log.column(name)``, each (N,)): ``index`` int64, ``timestamp`` float64 seconds,
     ``keyframe`` and ``dvo_ok`` bool, ``scale`` float64 (NaN for non-keyframes), ``in_view`` and
-    ``photometric_error`` float64, ``dropped`` and ``from_rest`` bool (see :class:`vo.tracking.TrackedFrame`). ``raw`` holds the
+    ``photometric_error`` float64, ``dropped``, ``from_rest`` and ``unit_outlier`` bool (see :class:`vo.tracking.TrackedFrame`). ``raw`` holds the
     tracked (unsmoothed) ``T_world_cam`` per frame, ``gt`` the ground truth (None once a frame
     without it was appended); ``num_keyframes`` counts the keyframes.
     """
@@ -178,7 +178,7 @@ class FrameLog:
         self._rows[self._n] = (
             tracked.index, tracked.timestamp, tracked.is_keyframe, tracked.dvo_ok,
             np.nan if tracked.scale is None else tracked.scale, tracked.in_view_fraction, tracked.photometric_error,
-            tracked.dropped, tracked.from_rest,
+            tracked.dropped, tracked.from_rest, tracked.unit_outlier,
         )
         self._n += 1
         self.num_keyframes += bool(tracked.is_keyframe)
@@ -200,7 +200,7 @@ class FrameLog:
             {"index": int(r["index"]), "timestamp": float(r["timestamp"]), "keyframe": bool(r["keyframe"]),
              "dvo_ok": bool(r["dvo_ok"]), "scale": None if np.isnan(r["scale"]) else float(r["scale"]),
              "in_view": float(r["in_view"]), "photometric_error": float(r["photometric_error"]),
-             "dropped": bool(r["dropped"]), "from_rest": bool(r["from_rest"])}
+             "dropped": bool(r["dropped"]), "from_rest": bool(r["from_rest"]), "unit_outlier": bool(r["unit_outlier"])}
             for r in rows
         ]
 
@@ -717,6 +717,7 @@ def _run_info(request: RunRequest, name: str, spec: str, config: RunConfig, resu
         "frames": result.frames.records(),
         "num_failed_frames": int((~dvo_ok).sum()),
         "num_tracked_from_rest": int(result.frames.column("from_rest").sum()),
+        "num_unit_outliers": int(result.frames.column("unit_outlier").sum()),
         "dropped_frames": list(result.dropped_frames),
         "interrupted": result.interrupted,
         "stopped_by": result.stopped_by,

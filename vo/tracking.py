@@ -97,6 +97,18 @@ class TrackingConfig:
         camera_height: camera height above the ground in metres; when set, every keyframe's
             depth is scaled to metres with the ground plane (falling back to ``keyframe_scale``
             where no plane is found).
+        unit_outlier_ratio: with ``keyframe_scale="source"``, no ``camera_height`` and
+            relative-unit depth (a network): a frame due to become a keyframe whose depth, aligned
+            to the current keyframe's geometry (:func:`vo.scale.align_depth_scale`), needs a factor
+            further than this from the source's unit (either way) is one where the network got the
+            whole image wrong (a wall filling the view: 1.7-6x on unseen synthetic worlds, against
+            a keyframe-to-keyframe spread of 1-4 % and at most 1.25x otherwise). It does not become
+            a keyframe: tracking stays on the current keyframe and the next frame is tried. None:
+            no check.
+        unit_outlier_frames: at most this many frames in a row are kept from becoming a keyframe
+            so; the next one becomes a keyframe at the source's unit whatever the check says (it
+            may be the current keyframe's depth that was wrong: the network's failures measured
+            lasted 1-5 frames).
         scale_min_pixels: fewest co-visible pixels for a keyframe scale alignment; with fewer the
             previous keyframe's factor is reused.
         road_attitude_sigma_deg: standard deviation (degrees) of a measurement, per keyframe, that
@@ -130,6 +142,8 @@ class TrackingConfig:
     motion_information: float = 0.01
     keyframe_scale: str = "source"
     camera_height: float | None = None
+    unit_outlier_ratio: float | None = 1.5
+    unit_outlier_frames: int = 10
     scale_min_pixels: int = 100
     road_attitude_sigma_deg: float | None = 5.0
     map_stride: int = 8
@@ -146,6 +160,11 @@ class TrackingConfig:
         if self.road_attitude_sigma_deg is not None and not self.road_attitude_sigma_deg > 0:
             raise ConfigError("tracking.road_attitude_sigma_deg must be positive (degrees) or null, got "
                               f"{self.road_attitude_sigma_deg}")
+        if self.unit_outlier_ratio is not None and not self.unit_outlier_ratio > 1.0:
+            raise ConfigError("tracking.unit_outlier_ratio must be above 1 (a factor either way) or null, got "
+                              f"{self.unit_outlier_ratio}")
+        if self.unit_outlier_frames < 0:
+            raise ConfigError(f"tracking.unit_outlier_frames must be 0 or more, got {self.unit_outlier_frames}")
         if self.retry_error_ratio is not None and not self.retry_error_ratio > 1.0:
             raise ConfigError("tracking.retry_error_ratio must be above 1 (at or below it every frame whose error "
                               f"did not fall would be solved again) or null, got {self.retry_error_ratio}")
@@ -167,6 +186,8 @@ class TrackedFrame:
         dropped: the frame could not be read; its pose is the motion model's (``dvo_ok`` False).
         from_rest: DVO failed from the motion model's guess and was tracked from rest
             (``TrackingConfig.retry_at_rest``).
+        unit_outlier: the frame was due to become a keyframe but did not: its depth's unit
+            disagreed with the keyframe's geometry (``TrackingConfig.unit_outlier_ratio``).
     """
 
     index: int
@@ -180,6 +201,7 @@ class TrackedFrame:
     photometric_error: float
     dropped: bool = False
     from_rest: bool = False
+    unit_outlier: bool = False
 
 
 @dataclass
@@ -226,6 +248,7 @@ class Tracker:
         self._poses = PoseBuffer()
         self._prev: list[tuple[int, np.ndarray]] = []  # last two (index, T_world_cam)
         self._failures = 0
+        self._unit_outliers = 0  # frames in a row kept from becoming a keyframe by unit_outlier_ratio
         self._last_scale = 1.0
         self._road_world: np.ndarray | None = None
         self._last_information = np.eye(6)  # until the first DVO success
@@ -286,8 +309,12 @@ class Tracker:
                 self.graph.keep(held.index)
             self.graph.update()
         new_kf = (ok and self._needs_keyframe(kf, result)) or self._failures >= self.config.lost_after
+        unit_outlier = new_kf and ok and self._unit_outlier(index, depth, T_world_cur, kf)
+        if unit_outlier:
+            new_kf = False
         scale = None
         if new_kf:
+            self._unit_outliers = 0
             scale, T_world_cur = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf, depth_error)
             self._failures = 0
         self._record(index, T_world_cur)
@@ -295,7 +322,7 @@ class Tracker:
             index=index, timestamp=float(timestamp), T_world_cam=T_world_cur, is_keyframe=new_kf,
             keyframe_index=kf.index, dvo_ok=ok, scale=scale,
             in_view_fraction=result.in_view_fraction, photometric_error=result.photometric_error,
-            from_rest=from_rest,
+            from_rest=from_rest, unit_outlier=unit_outlier,
         )
 
     def skip(self, index: int, timestamp: float) -> TrackedFrame:
@@ -471,6 +498,24 @@ class Tracker:
                            index, self._last_scale)
             scale = self._last_scale
         return scale, self._push_keyframe(index, gray, depth, colour, T_world_cur, scale, depth_error)
+
+    def _unit_outlier(self, index: int, depth: np.ndarray, T_world_cur: np.ndarray, kf: _Keyframe) -> bool:
+        """Whether ``depth``, aligned to keyframe ``kf``'s geometry, is further than
+        ``unit_outlier_ratio`` from the source's unit (``_last_scale``), so that the frame should
+        not become a keyframe; at most ``unit_outlier_frames`` in a row. Only where the source's
+        unit is the trajectory's: relative-unit depth, ``keyframe_scale="source"``, no camera height."""
+        cfg = self.config
+        if (cfg.unit_outlier_ratio is None or self.metric_depth or cfg.keyframe_scale != "source"
+                or cfg.camera_height is not None or self._unit_outliers >= cfg.unit_outlier_frames):
+            return False
+        aligned = align_depth_scale(kf.depth, se3_inverse(T_world_cur) @ kf.T_world_cam, depth, self.K,
+                                    min_pixels=cfg.scale_min_pixels)
+        if aligned is None or abs(np.log(aligned / self._last_scale)) <= np.log(cfg.unit_outlier_ratio):
+            return False
+        self._unit_outliers += 1
+        logger.info("frame %d: its depth is %.2fx keyframe %d's geometry's unit; not made a keyframe",
+                    index, self._last_scale / aligned, kf.index)
+        return True
 
     def _metric_scale(self, depth: np.ndarray) -> float | None:
         if self.config.camera_height is None:

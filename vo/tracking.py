@@ -40,6 +40,10 @@ logger = logging.getLogger(__name__)
 #: fewer; with half the lower image on the road, 100 hypotheses all miss it with probability 2e-6).
 _ROAD_STRIDE = 4
 _ROAD_HYPOTHESES = 100
+#: Pixel stride of the unit check's alignment (``TrackingConfig.unit_outlier_ratio``): a test for
+#: a factor of 1.5 needs no precision, and every 4th pixel costs a quarter of every 2nd's (1.2
+#: against 5.0 ms a keyframe at 416x128; on the 134 keyframes of a 300-frame world within 0.5 % of it).
+_UNIT_CHECK_STRIDE = 4
 
 #: Values of ``TrackingConfig.keyframe_scale``.
 KEYFRAME_SCALES = ("source", "align")
@@ -509,7 +513,7 @@ class Tracker:
                 or cfg.camera_height is not None or self._unit_outliers >= cfg.unit_outlier_frames):
             return False
         aligned = align_depth_scale(kf.depth, se3_inverse(T_world_cur) @ kf.T_world_cam, depth, self.K,
-                                    min_pixels=cfg.scale_min_pixels)
+                                    stride=_UNIT_CHECK_STRIDE, min_pixels=cfg.scale_min_pixels)
         if aligned is None or abs(np.log(aligned / self._last_scale)) <= np.log(cfg.unit_outlier_ratio):
             return False
         self._unit_outliers += 1

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from dvo_scene import K_416, PlaneWorld, ate_rmse, forward_trajectory
@@ -276,6 +278,47 @@ def test_the_unit_check_gives_way_after_unit_outlier_frames(sequence):
     assert after and after[0] == outliers[-1] + 1 and out[after[0]].scale == 1.0
     assert not any(f.unit_outlier for f in out[after[0]:])
     assert all(f.dvo_ok for f in out)
+
+
+class _SeeingReference(_ScriptedReference):
+    """A scripted reference that also says how much of the keyframe each frame sees."""
+
+    def __init__(self, *args, in_view: dict[int, float]) -> None:
+        super().__init__(*args)
+        self.in_view = in_view
+
+    def track(self, gray, T_init):
+        result = super().track(gray, T_init)
+        return dataclasses.replace(result, in_view_fraction=self.in_view.get(int(gray[0, 0]), 0.95))
+
+
+def test_a_frame_with_the_wrong_unit_that_sees_too_little_becomes_a_keyframe_at_the_geometrys(monkeypatch):
+    """Driving at a wall 30 m ahead, frames 5-7 come with depth 2.5x too near. Frame 5 already
+    sees too little of the keyframe to track on it (0.3, under half of ``keyframe_min_in_view``):
+    it becomes a keyframe at the factor that aligns it to the keyframe's geometry (2.5), not at
+    the source's unit. Frames 6 and 7, seeing enough of it, stay off; frame 8 is a keyframe at the
+    source's unit again."""
+    gt = _stop(0.5, 10, 10)
+    truth: dict[int, np.ndarray] = {}
+
+    def reference(gray, depth, K, config, depth_error=None):
+        kf = int(gray[0, 0])
+        for i in range(len(gt)):
+            truth[i] = se3_inverse(gt[i]) @ gt[kf]
+        return _SeeingReference(dict(truth), {}, 8.0, [], in_view={5: 0.3})
+
+    monkeypatch.setattr("vo.tracking.DvoReference", reference)
+    tracker = Tracker(K_416, TrackingConfig(extra_keyframes=0, keyframe_translation=1e-6, retry_at_rest=False))
+    out = []
+    for i in range(len(gt)):
+        wall = 30.0 - gt[i][2, 3]
+        depth = np.full((128, 416), wall * (0.4 if 5 <= i <= 7 else 1.0), np.float32)
+        out.append(tracker.track(i, 0.1 * i, np.full((128, 416), float(i), np.float32), depth))
+    assert [i for i, f in enumerate(out) if f.unit_outlier] == [5, 6, 7]
+    assert out[5].is_keyframe and out[5].scale == pytest.approx(2.5, rel=0.01)
+    assert not out[6].is_keyframe and not out[7].is_keyframe
+    assert out[8].is_keyframe and out[8].scale == 1.0 and not out[8].unit_outlier
+    assert all(f.scale == 1.0 for i, f in enumerate(out) if f.is_keyframe and i != 5)
 
 
 def test_unit_outlier_ratio_must_be_above_one():

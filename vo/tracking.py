@@ -106,13 +106,15 @@ class TrackingConfig:
             to the current keyframe's geometry (:func:`vo.scale.align_depth_scale`), needs a factor
             further than this from the source's unit (either way) is one where the network got the
             whole image wrong (a wall filling the view: 1.7-6x on unseen synthetic worlds, against
-            a keyframe-to-keyframe spread of 1-4 % and at most 1.25x otherwise). It does not become
-            a keyframe: tracking stays on the current keyframe and the next frame is tried. None:
-            no check.
-        unit_outlier_frames: at most this many frames in a row are kept from becoming a keyframe
-            so; the next one becomes a keyframe at the source's unit whatever the check says (it
-            may be the current keyframe's depth that was wrong: the network's failures measured
-            lasted 1-5 frames).
+            a keyframe-to-keyframe spread of 1-4 % and at most 1.25x otherwise). While the frame
+            still sees half of ``keyframe_min_in_view`` of the keyframe it does not become one
+            (tracking stays on the keyframe and the next frame is tried); below that it becomes a
+            keyframe at the alignment's factor, and the next keyframe starts from the source's unit
+            again. None: no check.
+        unit_outlier_frames: after this many such frames in a row the next due frame becomes a
+            keyframe at the source's unit whatever the check says (it may be the keyframe's unit
+            that was wrong, as when the network failed on the first frame; its failures measured
+            lasted 1-11 frames).
         scale_min_pixels: fewest co-visible pixels for a keyframe scale alignment; with fewer the
             previous keyframe's factor is reused.
         road_attitude_sigma_deg: standard deviation (degrees) of a measurement, per keyframe, that
@@ -190,8 +192,9 @@ class TrackedFrame:
         dropped: the frame could not be read; its pose is the motion model's (``dvo_ok`` False).
         from_rest: DVO failed from the motion model's guess and was tracked from rest
             (``TrackingConfig.retry_at_rest``).
-        unit_outlier: the frame was due to become a keyframe but did not: its depth's unit
-            disagreed with the keyframe's geometry (``TrackingConfig.unit_outlier_ratio``).
+        unit_outlier: the frame was due to become a keyframe but its depth's unit disagreed with
+            the keyframe's geometry (``TrackingConfig.unit_outlier_ratio``): it did not become one
+            or, if ``is_keyframe``, it took the geometry's unit (``scale``).
     """
 
     index: int
@@ -252,7 +255,7 @@ class Tracker:
         self._poses = PoseBuffer()
         self._prev: list[tuple[int, np.ndarray]] = []  # last two (index, T_world_cam)
         self._failures = 0
-        self._unit_outliers = 0  # frames in a row kept from becoming a keyframe by unit_outlier_ratio
+        self._unit_outliers = 0  # frames in a row whose depth's unit the check found off (unit_outlier_ratio)
         self._last_scale = 1.0
         self._road_world: np.ndarray | None = None
         self._last_information = np.eye(6)  # until the first DVO success
@@ -313,20 +316,22 @@ class Tracker:
                 self.graph.keep(held.index)
             self.graph.update()
         new_kf = (ok and self._needs_keyframe(kf, result)) or self._failures >= self.config.lost_after
-        unit_outlier = new_kf and ok and self._unit_outlier(index, depth, T_world_cur, kf)
-        if unit_outlier:
-            new_kf = False
+        unit = self._unit_outlier(index, depth, T_world_cur, kf) if new_kf and ok else None
+        if unit is not None and result.in_view_fraction >= 0.5 * self.config.keyframe_min_in_view:
+            new_kf = False  # tracking stays on the keyframe while it sees half of what keeps one
         scale = None
         if new_kf:
-            self._unit_outliers = 0
-            scale, T_world_cur = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf, depth_error)
+            if unit is None:
+                self._unit_outliers = 0
+            scale, T_world_cur = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf, depth_error,
+                                                    unit=unit)
             self._failures = 0
         self._record(index, T_world_cur)
         return TrackedFrame(
             index=index, timestamp=float(timestamp), T_world_cam=T_world_cur, is_keyframe=new_kf,
             keyframe_index=kf.index, dvo_ok=ok, scale=scale,
             in_view_fraction=result.in_view_fraction, photometric_error=result.photometric_error,
-            from_rest=from_rest, unit_outlier=unit_outlier,
+            from_rest=from_rest, unit_outlier=unit is not None,
         )
 
     def skip(self, index: int, timestamp: float) -> TrackedFrame:
@@ -487,8 +492,15 @@ class Tracker:
 
     def _new_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, colour: np.ndarray | None,
                       T_world_cur: np.ndarray, prev: _Keyframe,
-                      depth_error: np.ndarray | None) -> tuple[float, np.ndarray]:
-        """The new keyframe's depth scale and its pose (refined by the mapper, if any)."""
+                      depth_error: np.ndarray | None, *, unit: float | None = None) -> tuple[float, np.ndarray]:
+        """The new keyframe's depth scale and its pose (refined by the mapper, if any). ``unit``:
+        the factor the unit check found for a depth whose own unit is off (used for this keyframe
+        only; the next one starts from the source's unit again)."""
+        if unit is not None:
+            source = self._last_scale
+            T_world_cur = self._push_keyframe(index, gray, depth, colour, T_world_cur, unit, depth_error)
+            self._last_scale = source
+            return unit, T_world_cur
         scale = self._metric_scale(depth)
         if scale is None and self.config.keyframe_scale == "source":
             scale = self._last_scale
@@ -503,23 +515,23 @@ class Tracker:
             scale = self._last_scale
         return scale, self._push_keyframe(index, gray, depth, colour, T_world_cur, scale, depth_error)
 
-    def _unit_outlier(self, index: int, depth: np.ndarray, T_world_cur: np.ndarray, kf: _Keyframe) -> bool:
-        """Whether ``depth``, aligned to keyframe ``kf``'s geometry, is further than
-        ``unit_outlier_ratio`` from the source's unit (``_last_scale``), so that the frame should
-        not become a keyframe; at most ``unit_outlier_frames`` in a row. Only where the source's
-        unit is the trajectory's: relative-unit depth, ``keyframe_scale="source"``, no camera height."""
+    def _unit_outlier(self, index: int, depth: np.ndarray, T_world_cur: np.ndarray, kf: _Keyframe) -> float | None:
+        """The factor that aligns ``depth`` to keyframe ``kf``'s geometry where it is further than
+        ``unit_outlier_ratio`` from the source's unit (``_last_scale``), else None; None as well
+        after ``unit_outlier_frames`` such frames in a row. Only where the source's unit is the
+        trajectory's: relative-unit depth, ``keyframe_scale="source"``, no camera height."""
         cfg = self.config
         if (cfg.unit_outlier_ratio is None or self.metric_depth or cfg.keyframe_scale != "source"
                 or cfg.camera_height is not None or self._unit_outliers >= cfg.unit_outlier_frames):
-            return False
+            return None
         aligned = align_depth_scale(kf.depth, se3_inverse(T_world_cur) @ kf.T_world_cam, depth, self.K,
                                     stride=_UNIT_CHECK_STRIDE, min_pixels=cfg.scale_min_pixels)
         if aligned is None or abs(np.log(aligned / self._last_scale)) <= np.log(cfg.unit_outlier_ratio):
-            return False
+            return None
         self._unit_outliers += 1
-        logger.info("frame %d: its depth is %.2fx keyframe %d's geometry's unit; not made a keyframe",
-                    index, self._last_scale / aligned, kf.index)
-        return True
+        logger.info("frame %d: its depth is %.2fx keyframe %d's geometry's unit", index, self._last_scale / aligned,
+                    kf.index)
+        return aligned
 
     def _metric_scale(self, depth: np.ndarray) -> float | None:
         if self.config.camera_height is None:

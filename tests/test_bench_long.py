@@ -25,6 +25,18 @@ def _bench():
     return module
 
 
+def test_an_override_after_seq_is_refused_with_the_fix(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--seq 07 ba.enabled=true`` would run a sequence named ``ba.enabled=true`` and drop the
+    override; the parser says so instead. Before ``--seq`` or after ``--`` the override is kept."""
+    parser = _bench()._parser()
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--seq", "07", "ba.enabled=true"])
+    assert "'ba.enabled=true' is a config override, not a sequence" in capsys.readouterr().err
+    assert parser.parse_args(["ba.enabled=true", "--seq", "07"]).extra == ["ba.enabled=true"]
+    args = parser.parse_args(["--seq", "07", "--", "ba.enabled=true"])
+    assert args.seq == ["07"] and args.extra == ["ba.enabled=true"]
+
+
 @pytest.mark.slow
 def test_bench_long_runs_resumes_and_writes_its_table(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     poses = tmp_path / "poses"

@@ -79,10 +79,19 @@ class LongRun:
     other_cores: float | None = None  # cores other processes kept busy during the run (frames/s is comparable only near 0)
 
 
+def _sequence_id(value: str) -> str:
+    """A ``--seq`` value; a ``key=value`` there is a config override that ``--seq`` swallowed."""
+    if "=" in value:
+        raise argparse.ArgumentTypeError(f"{value!r} is a config override, not a sequence: put key=value "
+                                         "overrides before --seq, or after --")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bench_long.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seq", nargs="+", default=SEQUENCES, help="sequences 00-10 to run (default: all eleven)")
+    p.add_argument("--seq", nargs="+", type=_sequence_id, default=SEQUENCES,
+                   help="sequences 00-10 to run (default: all eleven); overrides go before it or after --")
     p.add_argument("--depth", nargs="+", default=list(DEPTHS), choices=DEPTHS,
                    help="depth sources (default: gt stereo model)")
     p.add_argument("--poses", type=Path, default=GT_POSES,

@@ -265,18 +265,33 @@ def test_a_frame_whose_depth_has_the_wrong_unit_does_not_become_a_keyframe(seque
     assert ate < 0.005 * _path_length(gt)
 
 
-def test_the_unit_check_gives_way_after_unit_outlier_frames(sequence):
-    """From frame 4 on every depth is 2.5x too near: perhaps it was the keyframe's that was
-    wrong. After ``unit_outlier_frames`` (2) frames kept back the next due frame becomes a
-    keyframe at the source's unit, and tracking goes on at that unit."""
-    _, frames = sequence
+def test_a_long_wrong_unit_takes_the_geometrys_after_unit_outlier_frames(sequence):
+    """From frame 4 on every depth is 2.5x too near (the network failing for the rest of the
+    drive). After ``unit_outlier_frames`` (2) frames kept off a keyframe, each frame due to become
+    one does so at the factor that aligns it to the geometry, so the trajectory keeps its scale."""
+    gt, frames = sequence
     scales = np.where(np.arange(FRAMES) >= 4, 0.4, 1.0)
-    _, out, _ = _run(frames, config=TrackingConfig(unit_outlier_frames=2), depth_scales=scales)
+    _, out, est = _run(frames, config=TrackingConfig(unit_outlier_frames=2), depth_scales=scales)
     outliers = [i for i, f in enumerate(out) if f.unit_outlier]
-    assert len(outliers) == 2 and outliers[0] >= 4
-    after = [i for i, f in enumerate(out) if f.is_keyframe and i > outliers[-1]]
-    assert after and after[0] == outliers[-1] + 1 and out[after[0]].scale == 1.0
-    assert not any(f.unit_outlier for f in out[after[0]:])
+    late = [i for i, f in enumerate(out) if f.is_keyframe and i >= 4]
+    assert outliers[:2] == [4, 5] and not out[4].is_keyframe and not out[5].is_keyframe
+    assert late and set(late) <= set(outliers)
+    assert all(out[i].scale == pytest.approx(2.5, rel=0.02) for i in late)
+    assert all(f.dvo_ok for f in out)
+    assert ate_rmse(est, gt, with_scale=False)[0] < 0.005 * _path_length(gt)
+
+
+def test_the_first_keyframes_unit_is_not_held_against_the_next(sequence):
+    """The first frame's depth is 2.5x too near: nothing vouches for its unit, so the next
+    keyframe is not checked against it and comes at the source's unit (as without the check: the
+    trajectory's unit changes once, and holds from there), instead of every later frame being
+    judged wrong against the first."""
+    _, frames = sequence
+    scales = np.ones(FRAMES)
+    scales[0] = 0.4
+    _, out, _ = _run(frames, depth_scales=scales)
+    assert not any(f.unit_outlier for f in out)
+    assert all(f.scale == 1.0 for f in out if f.is_keyframe)
     assert all(f.dvo_ok for f in out)
 
 

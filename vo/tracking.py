@@ -110,11 +110,11 @@ class TrackingConfig:
             still sees half of ``keyframe_min_in_view`` of the keyframe it does not become one
             (tracking stays on the keyframe and the next frame is tried); below that it becomes a
             keyframe at the alignment's factor, and the next keyframe starts from the source's unit
-            again. None: no check.
-        unit_outlier_frames: after this many such frames in a row the next due frame becomes a
-            keyframe at the source's unit whatever the check says (it may be the keyframe's unit
-            that was wrong, as when the network failed on the first frame; its failures measured
-            lasted 1-11 frames).
+            again. Only against a keyframe that vouches for its unit: not the first (nothing
+            checked it) nor one made at a pose DVO did not track. None: no check.
+        unit_outlier_frames: at most this many such frames in a row stay off a keyframe; after
+            them each frame due to become one does so at the alignment's factor until a frame's
+            own unit agrees again (the network's failures measured lasted 1-11 frames).
         scale_min_pixels: fewest co-visible pixels for a keyframe scale alignment; with fewer the
             previous keyframe's factor is reused.
         road_attitude_sigma_deg: standard deviation (degrees) of a measurement, per keyframe, that
@@ -218,6 +218,7 @@ class _Keyframe:
     depth: np.ndarray  # scaled to trajectory units
     median_depth: float
     reference: DvoReference
+    vouches: bool = True  # later frames' depth units may be checked against its geometry (unit_outlier_ratio)
 
 
 class Tracker:
@@ -316,15 +317,18 @@ class Tracker:
                 self.graph.keep(held.index)
             self.graph.update()
         new_kf = (ok and self._needs_keyframe(kf, result)) or self._failures >= self.config.lost_after
-        unit = self._unit_outlier(index, depth, T_world_cur, kf) if new_kf and ok else None
-        if unit is not None and result.in_view_fraction >= 0.5 * self.config.keyframe_min_in_view:
-            new_kf = False  # tracking stays on the keyframe while it sees half of what keeps one
+        unit = self._unit_outlier(index, depth, T_world_cur, kf) if new_kf and ok and kf.vouches else None
+        if unit is not None:
+            self._unit_outliers += 1
+            if (result.in_view_fraction >= 0.5 * self.config.keyframe_min_in_view
+                    and self._unit_outliers <= self.config.unit_outlier_frames):
+                new_kf = False  # tracking stays on the keyframe while it sees half of what keeps one
         scale = None
         if new_kf:
             if unit is None:
                 self._unit_outliers = 0
             scale, T_world_cur = self._new_keyframe(index, gray, depth, colour, T_world_cur, kf, depth_error,
-                                                    unit=unit)
+                                                    unit=unit, vouches=ok)
             self._failures = 0
         self._record(index, T_world_cur)
         return TrackedFrame(
@@ -394,7 +398,7 @@ class Tracker:
         scale = self._metric_scale(depth)
         if scale is None:
             scale = 1.0
-        T = self._push_keyframe(index, gray, depth, colour, T, scale, depth_error)
+        T = self._push_keyframe(index, gray, depth, colour, T, scale, depth_error, vouches=False)
         self._record(index, T)
         return TrackedFrame(
             index=index, timestamp=float(timestamp), T_world_cam=T, is_keyframe=True, keyframe_index=index,
@@ -492,13 +496,15 @@ class Tracker:
 
     def _new_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, colour: np.ndarray | None,
                       T_world_cur: np.ndarray, prev: _Keyframe,
-                      depth_error: np.ndarray | None, *, unit: float | None = None) -> tuple[float, np.ndarray]:
+                      depth_error: np.ndarray | None, *, unit: float | None = None,
+                      vouches: bool = True) -> tuple[float, np.ndarray]:
         """The new keyframe's depth scale and its pose (refined by the mapper, if any). ``unit``:
         the factor the unit check found for a depth whose own unit is off (used for this keyframe
-        only; the next one starts from the source's unit again)."""
+        only; the next one starts from the source's unit again). ``vouches``: whether later frames'
+        units may be checked against it (not for a keyframe made at a pose DVO did not track)."""
         if unit is not None:
             source = self._last_scale
-            T_world_cur = self._push_keyframe(index, gray, depth, colour, T_world_cur, unit, depth_error)
+            T_world_cur = self._push_keyframe(index, gray, depth, colour, T_world_cur, unit, depth_error, vouches)
             self._last_scale = source
             return unit, T_world_cur
         scale = self._metric_scale(depth)
@@ -513,22 +519,21 @@ class Tracker:
             logger.warning("keyframe %d: too little overlap to align the depth scale; reusing %.4g",
                            index, self._last_scale)
             scale = self._last_scale
-        return scale, self._push_keyframe(index, gray, depth, colour, T_world_cur, scale, depth_error)
+        return scale, self._push_keyframe(index, gray, depth, colour, T_world_cur, scale, depth_error, vouches)
 
     def _unit_outlier(self, index: int, depth: np.ndarray, T_world_cur: np.ndarray, kf: _Keyframe) -> float | None:
         """The factor that aligns ``depth`` to keyframe ``kf``'s geometry where it is further than
-        ``unit_outlier_ratio`` from the source's unit (``_last_scale``), else None; None as well
-        after ``unit_outlier_frames`` such frames in a row. Only where the source's unit is the
-        trajectory's: relative-unit depth, ``keyframe_scale="source"``, no camera height."""
+        ``unit_outlier_ratio`` from the source's unit (``_last_scale``), else None. Only where the
+        source's unit is the trajectory's: relative-unit depth, ``keyframe_scale="source"``, no
+        camera height."""
         cfg = self.config
         if (cfg.unit_outlier_ratio is None or self.metric_depth or cfg.keyframe_scale != "source"
-                or cfg.camera_height is not None or self._unit_outliers >= cfg.unit_outlier_frames):
+                or cfg.camera_height is not None):
             return None
         aligned = align_depth_scale(kf.depth, se3_inverse(T_world_cur) @ kf.T_world_cam, depth, self.K,
                                     stride=_UNIT_CHECK_STRIDE, min_pixels=cfg.scale_min_pixels)
         if aligned is None or abs(np.log(aligned / self._last_scale)) <= np.log(cfg.unit_outlier_ratio):
             return None
-        self._unit_outliers += 1
         logger.info("frame %d: its depth is %.2fx keyframe %d's geometry's unit", index, self._last_scale / aligned,
                     kf.index)
         return aligned
@@ -543,7 +548,8 @@ class Tracker:
         return self.config.camera_height / plane.height
 
     def _push_keyframe(self, index: int, gray: np.ndarray, depth: np.ndarray, colour: np.ndarray | None,
-                       T_world_cam: np.ndarray, scale: float, depth_error: np.ndarray | None) -> np.ndarray:
+                       T_world_cam: np.ndarray, scale: float, depth_error: np.ndarray | None,
+                       vouches: bool = True) -> np.ndarray:
         """Make the frame a keyframe (through the mapper, if any); returns its pose."""
         d = np.asarray(depth, dtype=np.float32)
         d = np.where(np.isfinite(d) & (d > 0), d * np.float32(scale), 0.0).astype(np.float32)
@@ -554,7 +560,7 @@ class Tracker:
         median = float(np.median(d[valid])) if np.any(valid) else 1.0
         self._keyframes.append(_Keyframe(
             index=index, T_world_cam=T_world_cam, depth=d, median_depth=median,
-            reference=DvoReference(gray, d, self.K, self._dvo, depth_error=depth_error),
+            reference=DvoReference(gray, d, self.K, self._dvo, depth_error=depth_error), vouches=vouches,
         ))
         self._map[index] = self._subsample_points(gray, d, colour)
         while len(self._map) > max(1, self.config.map_keyframes):

@@ -265,20 +265,21 @@ def test_a_frame_whose_depth_has_the_wrong_unit_does_not_become_a_keyframe(seque
     assert ate < 0.005 * _path_length(gt)
 
 
-def test_a_long_wrong_unit_takes_the_geometrys_after_unit_outlier_frames(sequence):
-    """From frame 4 on every depth is 2.5x too near (the network failing for the rest of the
-    drive). After ``unit_outlier_frames`` (2) frames kept off a keyframe, each frame due to become
-    one does so at the factor that aligns it to the geometry, so the trajectory keeps its scale."""
-    gt, frames = sequence
+def test_a_long_wrong_unit_takes_the_geometrys_then_the_sources(sequence):
+    """From frame 4 on every depth is 2.5x too near. With ``unit_outlier_frames`` 2: two frames
+    stay off a keyframe, the due frames among the next two become keyframes at the factor that
+    aligns them to the geometry, and after that the next due frame is a keyframe at the source's
+    unit (a disagreement that long is the source's unit having moved); from there on the frames
+    agree with it."""
+    _, frames = sequence
     scales = np.where(np.arange(FRAMES) >= 4, 0.4, 1.0)
-    _, out, est = _run(frames, config=TrackingConfig(unit_outlier_frames=2), depth_scales=scales)
+    _, out, _ = _run(frames, config=TrackingConfig(unit_outlier_frames=2), depth_scales=scales)
     outliers = [i for i, f in enumerate(out) if f.unit_outlier]
-    late = [i for i, f in enumerate(out) if f.is_keyframe and i >= 4]
-    assert outliers[:2] == [4, 5] and not out[4].is_keyframe and not out[5].is_keyframe
-    assert late and set(late) <= set(outliers)
-    assert all(out[i].scale == pytest.approx(2.5, rel=0.02) for i in late)
+    assert len(outliers) == 4 and outliers[:2] == [4, 5] and not out[4].is_keyframe and not out[5].is_keyframe
+    assert all(out[i].is_keyframe and out[i].scale == pytest.approx(2.5, rel=0.02) for i in outliers[2:])
+    given = next(i for i, f in enumerate(out) if f.is_keyframe and i > outliers[-1])
+    assert out[given].scale == 1.0 and not any(f.unit_outlier for f in out[given:])
     assert all(f.dvo_ok for f in out)
-    assert ate_rmse(est, gt, with_scale=False)[0] < 0.005 * _path_length(gt)
 
 
 def test_the_first_keyframes_unit_is_not_held_against_the_next(sequence):

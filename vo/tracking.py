@@ -112,9 +112,11 @@ class TrackingConfig:
             keyframe at the alignment's factor, and the next keyframe starts from the source's unit
             again. Only against a keyframe that vouches for its unit: not the first (nothing
             checked it) nor one made at a pose DVO did not track. None: no check.
-        unit_outlier_frames: at most this many such frames in a row stay off a keyframe; after
-            them each frame due to become one does so at the alignment's factor until a frame's
-            own unit agrees again (the network's failures measured lasted 1-11 frames).
+        unit_outlier_frames: at most this many such frames in a row stay off a keyframe; for as
+            many more each frame due to become one does so at the alignment's factor; after twice
+            this many the next due frame becomes one at the source's unit (a disagreement that
+            outlasts the network's failures, measured at 1-11 frames, is its unit having moved
+            with the scene: a 5x swing over the first 80 frames of long drive 08).
         scale_min_pixels: fewest co-visible pixels for a keyframe scale alignment; with fewer the
             previous keyframe's factor is reused.
         road_attitude_sigma_deg: standard deviation (degrees) of a measurement, per keyframe, that
@@ -320,8 +322,10 @@ class Tracker:
         unit = self._unit_outlier(index, depth, T_world_cur, kf) if new_kf and ok and kf.vouches else None
         if unit is not None:
             self._unit_outliers += 1
-            if (result.in_view_fraction >= 0.5 * self.config.keyframe_min_in_view
-                    and self._unit_outliers <= self.config.unit_outlier_frames):
+            n = self.config.unit_outlier_frames
+            if self._unit_outliers > 2 * n:
+                unit = None  # longer than the network's failures last: its unit has moved, take it
+            elif result.in_view_fraction >= 0.5 * self.config.keyframe_min_in_view and self._unit_outliers <= n:
                 new_kf = False  # tracking stays on the keyframe while it sees half of what keeps one
         scale = None
         if new_kf:

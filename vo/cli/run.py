@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     failed = summary.run_info["num_failed_frames"]
     rest = summary.run_info["num_tracked_from_rest"]
     outliers = summary.run_info["num_unit_outliers"]
-    deferred = f", {outliers} kept from becoming keyframes (their depth's unit was off)" if outliers else ""
+    deferred = (f", {outliers} with their depth's unit off (kept from becoming keyframes, or rescaled)"
+                if outliers else "")
     print(f"{len(result.frames)} frames at {result.fps:.1f} frames/s{state}; {failed} not tracked by DVO "
           f"({rest} more tracked from rest), {len(result.dropped_frames)} dropped{deferred}; {stages}")
     if summary.evaluation is not None:

@@ -390,7 +390,8 @@ def test_with_the_model_ba_lowers_the_front_ends_ate_on_an_unseen_drive(tmp_path
     issue asks for at most half. On vo-synth world 25 (varied look, exposure changes, a moving
     car; a turn of 4.3 deg a frame from frame 20 on; never used to tune anything), the whole
     600-frame drive, every frame tracked by DVO in both, ATE after Sim(3), measured 2026-12-24 on
-    a 2-core AMD EPYC with AVX-512: front end alone 5.78 m, with the adjustment 2.64 m (x0.46;
+    a 2-core AMD EPYC with AVX-512: front end alone 5.78 m, with the adjustment 2.53 m (x0.44;
+    2.64 m, x0.46, with the ten times stiffer depth prior of before, ``ba.prior_weight`` 1e4;
     5.85 / 2.87 m, x0.49, before the tracker kept frames whose depth has the wrong unit from
     becoming keyframes, ``tracking.unit_outlier_ratio``, three of them here; 5.64 / 2.83 m, x0.50,
     before DVO's levels rechecked the motion model's guess, ``tracking.dvo.recheck_guess``) since

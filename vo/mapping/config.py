@@ -23,9 +23,11 @@ class BAConfig:
             (:func:`vo.mapping.points.select_points`).
         prior_weight: weight of a relative-unit depth source's (a network's) inverse depth as a
             prior on each point, per unit of relative inverse-depth error squared, in the
-            photometric residuals' units (intensity^2): 1e4 means a 1 % depth error costs as much
+            photometric residuals' units (intensity^2): 1e3 means a 3 % depth error costs as much
             as a 1.4 intensity-level residual. The images decide where they can; the prior
-            holds the rest.
+            holds the rest. 1e4 (ten times stiffer) held the network's wrong shapes in sharp turns,
+            where they turn the camera: 1e3 lowered r_err on all eleven long drives (x0.76) and on
+            29 of 32 unseen 600-frame worlds (docs/mapping.md).
         prior_weight_metric: the same for metric depth (ground truth, stereo), which is
             usually better than what a few keyframes triangulate: with 1e3 instead, exact depth
             gave 3x the ATE of the front end alone on a synthetic world, with 1e6 0.7x.
@@ -85,7 +87,7 @@ class BAConfig:
     enabled: bool = True
     window: int = 7
     points: int = 1500
-    prior_weight: float = 1e4
+    prior_weight: float = 1e3
     prior_weight_metric: float = 1e6
     scale_weight: float = 1e6
     unit_weight: float = 0.0

@@ -29,10 +29,10 @@ def window() -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
 
 
 def _mapper(window, *, config: BAConfig, perturb_pose: float = 0.0, perturb_depth: float = 0.0,
-            exposure: dict[int, tuple[float, float]] | None = None, seed: int = 0) -> LocalMapper:
+            exposure: dict[int, tuple[float, float]] | None = None, seed: int = 0, metric: bool = True) -> LocalMapper:
     gt, renders = window
     rng = np.random.default_rng(seed)
-    mapper = LocalMapper(K_416, config, metric=True)
+    mapper = LocalMapper(K_416, config, metric=metric)
     for n, (i, (image, depth)) in enumerate(zip(FRAMES, renders, strict=True)):
         T = gt[i]
         if n and perturb_pose:
@@ -201,6 +201,24 @@ def test_perturbed_poses_are_recovered(window) -> None:
         print(f"baseline {base:.2f} m: translation {1000 * t0:.1f} -> {1000 * t1:.1f} mm, rotation {r0:.3f} -> {r1:.4f} deg")
         assert t1 < 0.01 * base and r1 < 0.05
     assert max(t for t, _, _ in before) > 0.03 and max(r for _, _, r in before) > 0.2  # it had work to do
+
+
+@pytest.mark.parametrize("metric", [False, True])
+def test_the_graph_weighs_the_window_by_the_kind_of_depth(window, metric: bool) -> None:
+    """The relative pose handed to the graph carries ``graph_information_scale`` times its share of
+    the window's information with a network's depth and ``graph_information_scale_metric`` times
+    it with metric depth; the pose itself is the same whatever the factor."""
+    relatives = {}
+    for network, metric_factor in ((1.0, 1.0), (10.0, 1.0), (1.0, 4.0)):
+        config = BAConfig(window=6, graph_information_scale=network, graph_information_scale_metric=metric_factor)
+        mapper = _mapper(window, config=config, perturb_pose=1.0, metric=metric)
+        relatives[network, metric_factor] = mapper._relative(mapper.optimize(3))
+    base = relatives[1.0, 1.0]
+    assert base is not None and np.all(np.isfinite(base[3])) and np.linalg.eigvalsh(base[3]).min() > 0
+    for (network, metric_factor), (anchor, new, T, info) in relatives.items():
+        assert (anchor, new) == base[:2]
+        np.testing.assert_allclose(T, base[2], atol=1e-12)
+        np.testing.assert_allclose(info, base[3] * (metric_factor if metric else network), rtol=1e-9)
 
 
 def test_perturbed_depths_are_recovered_by_the_images(window) -> None:
@@ -390,8 +408,10 @@ def test_with_the_model_ba_lowers_the_front_ends_ate_on_an_unseen_drive(tmp_path
     issue asks for at most half. On vo-synth world 25 (varied look, exposure changes, a moving
     car; a turn of 4.3 deg a frame from frame 20 on; never used to tune anything), the whole
     600-frame drive, every frame tracked by DVO in both, ATE after Sim(3), measured 2026-12-24 on
-    a 2-core AMD EPYC with AVX-512: front end alone 5.78 m, with the adjustment 2.53 m (x0.44;
-    2.64 m, x0.46, with the ten times stiffer depth prior of before, ``ba.prior_weight`` 1e4;
+    a 2-core AMD EPYC with AVX-512: front end alone 5.78 m, with the adjustment 2.39 m (x0.41;
+    2.53 m, x0.44, with the window's relative poses weighted ten times less in the graph,
+    ``ba.graph_information_scale`` 1; 2.64 m, x0.46, with the ten times stiffer depth prior of
+    before, ``ba.prior_weight`` 1e4;
     5.85 / 2.87 m, x0.49, before the tracker kept frames whose depth has the wrong unit from
     becoming keyframes, ``tracking.unit_outlier_ratio``, three of them here; 5.64 / 2.83 m, x0.50,
     before DVO's levels rechecked the motion model's guess, ``tracking.dvo.recheck_guess``) since

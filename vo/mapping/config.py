@@ -71,9 +71,17 @@ class BAConfig:
             window at it: a loop that lets the unit wander with the window's photometric noise
             (with the shipped model, held-out worlds 01-09: ATE x0.83 without it, lower on all
             nine; docs/mapping.md). Free prior scales always pass the unit on (it is theirs).
-        graph_information_scale: factor on the information of the relative pose (oldest
-            keyframe of the window to the newest) handed to the pose graph, on top of its share
-            ``1 / (keyframes - 1)`` (consecutive windows share their observations); 0 adds none.
+        graph_information_scale: with relative-unit depth (a network), the factor on the
+            information of the relative pose (oldest keyframe of the window to the newest) handed
+            to the pose graph, on top of its share ``1 / (keyframes - 1)`` (consecutive windows
+            share their observations); 0 adds none. 10: the front end's edges, which take the
+            network's depth as given, carry its heading errors into the graph, while the window's
+            information leaves the depth free; at 1 the graph's heading was worse than the
+            tracked trajectory's (docs/mapping.md, "The window's relative poses outweigh the
+            front end's edges").
+        graph_information_scale_metric: the same for metric depth (ground truth, stereo), whose
+            front-end edges are not bent by the depth (10 instead: up to x1.29 of 1's ATE with
+            exact depth on held-out worlds).
         marginalize: keep what a keyframe leaving the window says about the others as a
             quadratic prior (:mod:`vo.mapping.marginal`); off: drop it.
         depth_check: search each new keyframe's points along their epipolar lines in the
@@ -101,7 +109,8 @@ class BAConfig:
     prior_scale: str = "fixed"
     refine_depth: bool = True
     refine_unit: bool = False
-    graph_information_scale: float = 1.0
+    graph_information_scale: float = 10.0
+    graph_information_scale_metric: float = 1.0
     marginalize: bool = False
     depth_check: bool = False
     depth_check_range: float = 2.0

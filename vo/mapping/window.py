@@ -165,6 +165,7 @@ class LocalMapper:
         self.config = config
         self.free_scale = config.prior_scale == "free" or (config.prior_scale == "auto" and not metric)
         self.prior_weight = config.prior_weight_metric if metric else config.prior_weight
+        self.graph_scale = config.graph_information_scale_metric if metric else config.graph_information_scale
         # Metric depth goes to the front end as it is: correcting exact depth with the window's
         # points (which carry the poses' errors) doubled the ATE on a synthetic world.
         self.refine_depth = config.refine_depth and not metric
@@ -423,7 +424,7 @@ class LocalMapper:
         """The anchor-to-newest relative pose with the information of the newest pose once the
         points and the other keyframes are marginalised (for the pose graph), divided among the
         windows that share its observations."""
-        if self.config.graph_information_scale <= 0 or len(self.keyframes) < 2 or not stats["iterations"]:
+        if self.graph_scale <= 0 or len(self.keyframes) < 2 or not stats["iterations"]:
             return None
         arrays, obs, ev, T, affine, scale, inv_depth, free, _ = self._last
         ne = self._equations(arrays, obs, ev, T, affine, scale, inv_depth)
@@ -443,7 +444,7 @@ class LocalMapper:
         # Consecutive windows share all but one keyframe, so the same observations reach the graph
         # in up to (keyframes - 1) of these relative poses: each carries that share of them.
         share = 1.0 / max(1, len(self.keyframes) - 1)
-        info = 0.5 * (info + info.T) / sigma2 * share * self.config.graph_information_scale
+        info = 0.5 * (info + info.T) / sigma2 * share * self.graph_scale
         anchor, newest = self.keyframes[0], self.keyframes[-1]
         return anchor.index, newest.index, se3_inverse(anchor.T_world_cam) @ newest.T_world_cam, info
 

@@ -99,3 +99,29 @@ def test_oracle_source_takes_a_reference_source_in_the_place_of_rendered_depth(b
     source = budget.OracleDepthSource(Fixed(p), "model-scale", reference=Fixed(reference))
     assert source.needs_stereo and not source.needs_gt_depth  # vo-run's reader then loads the right image
     np.testing.assert_allclose(source.predict(frame).depth, _variant(budget, "model-scale", p, g), rtol=1e-6)
+
+
+@pytest.mark.parametrize("with_reference", [False, True])
+def test_the_gt_variant_is_handed_over_as_depth_gt_or_stereo_hands_it(budget, depths, with_reference):
+    """``gt`` stands for ``--depth gt`` (metric and exact) or, with a reference source,
+    ``--depth stereo`` (metric, not exact): the tracker and the mapper treat metric depth
+    differently from a network's, so the ratios against it would otherwise be against another
+    run. Every other variant stays relative-unit depth."""
+    p, g = depths
+
+    class Fixed:
+        def __init__(self, depth: np.ndarray) -> None:
+            self.depth = depth
+
+        def predict(self, frame: Frame) -> DepthMap:
+            return DepthMap.from_depth(self.depth, metric=False)
+
+    frame = Frame(index=0, timestamp=0.0, image=np.zeros(g.shape, np.uint8), K=np.eye(3),
+                  depth=None if with_reference else g)
+    reference = Fixed(g) if with_reference else None
+    out = budget.OracleDepthSource(Fixed(p), "gt", reference=reference).predict(frame)
+    assert out.metric and out.exact == (not with_reference)
+    np.testing.assert_allclose(out.depth, g, rtol=1e-6)
+    for variant in ("model", "model-shape", "model-scale", "model-within-5%"):
+        other = budget.OracleDepthSource(Fixed(p), variant, reference=reference).predict(frame)
+        assert not other.metric and not other.exact

@@ -88,7 +88,10 @@ class OracleDepthSource:
         g = np.where(np.isfinite(g), g, 0.0)
         s = frame_scale(p, g)
         self.scales.append(s)
-        return DepthMap.from_depth(self.combine(p, g, s), metric=False)
+        # ``gt`` is handed over as ``--depth gt`` / ``--depth stereo`` hand it (metric; rendered depth
+        # exact): the tracker and the mapper treat metric depth differently from a network's.
+        gt = self.name == "gt"
+        return DepthMap.from_depth(self.combine(p, g, s), metric=gt, exact=gt and self.reference is None)
 
 
 def run_world(root: Path, seq: str, model: OnnxDepthSource, frames: int, *, real: bool = False) -> dict[str, dict[str, float]]:

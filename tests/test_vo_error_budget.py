@@ -14,6 +14,16 @@ from vo.depth.base import DepthMap
 TOOL = Path(__file__).resolve().parents[1] / "tools" / "vo_error_budget.py"
 
 
+class _Fixed:
+    """A depth source that gives the same relative-unit depth for every frame."""
+
+    def __init__(self, depth: np.ndarray) -> None:
+        self.depth = depth
+
+    def predict(self, frame: Frame) -> DepthMap:
+        return DepthMap.from_depth(self.depth, metric=False)
+
+
 @pytest.fixture(scope="module")
 def budget():
     spec = importlib.util.spec_from_file_location("vo_error_budget", TOOL)
@@ -72,12 +82,8 @@ def test_within_5_percent_keeps_exactly_the_close_pixels(budget, depths):
 def test_oracle_source_combines_the_models_prediction_with_the_frames_depth(budget, depths):
     p, g = depths
 
-    class FixedModel:
-        def predict(self, frame: Frame) -> DepthMap:
-            return DepthMap.from_depth(p, metric=False)
-
     frame = Frame(index=0, timestamp=0.0, image=np.zeros(g.shape, np.uint8), K=np.eye(3), depth=g)
-    source = budget.OracleDepthSource(FixedModel(), "model-shape")
+    source = budget.OracleDepthSource(_Fixed(p), "model-shape")
     out = source.predict(frame)
     assert source.needs_gt_depth and not out.metric
     np.testing.assert_allclose(out.depth, _variant(budget, "model-shape", p, g), rtol=1e-6)
@@ -87,16 +93,9 @@ def test_oracle_source_combines_the_models_prediction_with_the_frames_depth(budg
 def test_oracle_source_takes_a_reference_source_in_the_place_of_rendered_depth(budget, depths):
     p, g = depths
 
-    class Fixed:
-        def __init__(self, depth: np.ndarray) -> None:
-            self.depth = depth
-
-        def predict(self, frame: Frame) -> DepthMap:
-            return DepthMap.from_depth(self.depth, metric=False)
-
     reference = np.where(g > 0, g, np.inf).astype(np.float32)  # stereo marks unknown pixels inf, not 0
     frame = Frame(index=0, timestamp=0.0, image=np.zeros(g.shape, np.uint8), K=np.eye(3), depth=None)
-    source = budget.OracleDepthSource(Fixed(p), "model-scale", reference=Fixed(reference))
+    source = budget.OracleDepthSource(_Fixed(p), "model-scale", reference=_Fixed(reference))
     assert source.needs_stereo and not source.needs_gt_depth  # vo-run's reader then loads the right image
     np.testing.assert_allclose(source.predict(frame).depth, _variant(budget, "model-scale", p, g), rtol=1e-6)
 
@@ -109,19 +108,12 @@ def test_the_gt_variant_is_handed_over_as_depth_gt_or_stereo_hands_it(budget, de
     run. Every other variant stays relative-unit depth."""
     p, g = depths
 
-    class Fixed:
-        def __init__(self, depth: np.ndarray) -> None:
-            self.depth = depth
-
-        def predict(self, frame: Frame) -> DepthMap:
-            return DepthMap.from_depth(self.depth, metric=False)
-
     frame = Frame(index=0, timestamp=0.0, image=np.zeros(g.shape, np.uint8), K=np.eye(3),
                   depth=None if with_reference else g)
-    reference = Fixed(g) if with_reference else None
-    out = budget.OracleDepthSource(Fixed(p), "gt", reference=reference).predict(frame)
+    reference = _Fixed(g) if with_reference else None
+    out = budget.OracleDepthSource(_Fixed(p), "gt", reference=reference).predict(frame)
     assert out.metric and out.exact == (not with_reference)
     np.testing.assert_allclose(out.depth, g, rtol=1e-6)
     for variant in ("model", "model-shape", "model-scale", "model-within-5%"):
-        other = budget.OracleDepthSource(Fixed(p), variant, reference=reference).predict(frame)
+        other = budget.OracleDepthSource(_Fixed(p), variant, reference=reference).predict(frame)
         assert not other.metric and not other.exact

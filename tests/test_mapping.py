@@ -406,7 +406,8 @@ def test_ba_with_exact_depth_stays_close_to_the_front_end(synth_root) -> None:
 def test_with_the_model_ba_lowers_the_front_ends_ate_on_an_unseen_drive(tmp_path_factory) -> None:
     """The issue's end-to-end check with the shipped model: ATE with BA against without. The
     issue asks for at most half. On vo-synth world 25 (varied look, exposure changes, a moving
-    car; a turn of 4.3 deg a frame from frame 20 on; never used to tune anything), the whole
+    car; a turn of 4.3 deg a frame from frame 20 on; not used to tune anything before
+    ``ba.graph_information_scale``, which worlds 24-33 chose), the whole
     600-frame drive, every frame tracked by DVO in both, ATE after Sim(3), measured 2026-12-24 on
     a 2-core AMD EPYC with AVX-512: front end alone 5.78 m, with the adjustment 2.39 m (x0.41;
     2.53 m, x0.44, with the window's relative poses weighted ten times less in the graph,
@@ -528,3 +529,12 @@ def test_depth_check_settings_are_validated() -> None:
         BAConfig(depth_check_range=1.0)
     with pytest.raises(ConfigError, match="depth_check_weight"):
         BAConfig(depth_check_weight=0.0)
+
+
+@pytest.mark.parametrize("key", ["graph_information_scale", "graph_information_scale_metric"])
+def test_a_negative_graph_weight_is_refused(key: str) -> None:
+    from vo.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="must be 0 or positive"):
+        BAConfig(**{key: -1.0})
+    assert getattr(BAConfig(**{key: 0.0}), key) == 0.0  # 0: no relative pose information

@@ -126,6 +126,10 @@ class BAConfig:
                               f"{self.prior_weight}, {self.prior_weight_metric}")
         if not self.unit_weight >= 0:
             raise ConfigError(f"ba.unit_weight must be 0 or positive, got {self.unit_weight}")
+        if not (self.graph_information_scale >= 0 and self.graph_information_scale_metric >= 0):
+            raise ConfigError("ba.graph_information_scale and ba.graph_information_scale_metric must be 0 or positive "
+                              f"(a negative information is no measurement), got {self.graph_information_scale}, "
+                              f"{self.graph_information_scale_metric}")
         if self.iterations < 1:
             raise ConfigError(f"ba.iterations must be at least 1, got {self.iterations}")
         if self.prior_scale not in ("auto", "free", "fixed"):

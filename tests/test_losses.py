@@ -238,3 +238,39 @@ def test_non_differentiable_ddvo_same_pose_and_loss_but_no_gradient_through_the_
     assert torch.isfinite(grads[1]).all() and grads[1].abs().sum() > 0
     difference = float((grads[0] - grads[1]).abs().sum() / grads[0].abs().sum())
     assert difference > 1e-3, "the differentiable DVO's gradient should include the path through the pose"
+
+
+def test_depth_consistency_sees_a_frame_at_another_unit_and_not_one_unit_for_all(triplet):
+    """The geometric consistency term (``loss.consistency_weight``) is zero for the true depths
+    of a triplet at the true poses, whatever one unit all three frames share; a source predicted
+    1.1x too near (inverse depth x1.1) costs ``0.1 / 2.1`` at every valid pixel, and a wrong
+    pose costs too. It reaches ``total`` with its weight and gives the scaled frame a gradient."""
+    images, depths, T_src_ref, K = triplet
+    batch = TripletBatch(images, K)
+    mean = float((1.0 / depths[0, 1]).mean())
+    T = T_src_ref.clone()
+    T[..., :3, 3] *= mean  # the pose in I2's normalised unit, as a pose strategy fits it
+    cfg = LossConfig(consistency_weight=0.5)
+    true_inv = 1.0 / depths[0]
+
+    def consistency(inv: torch.Tensor, poses: torch.Tensor = T, scale: float = 1.0) -> tuple[float, object, nn.Module]:
+        net = _FixedDepth(inv, scale=scale)
+        out = compute_losses(batch, net, _FixedPoses(poses), cfg)
+        return float(out.terms["consistency/s0"].detach()), out, net
+
+    term, out, _ = consistency(true_inv)
+    assert term < 1e-3
+    assert torch.isclose(out.total, out.photometric + 0.01 * out.smoothness + 0.5 * out.terms["consistency/s0"])
+    assert consistency(true_inv, scale=3.0)[0] == pytest.approx(term, abs=1e-6)
+    off = true_inv.clone()
+    off[0] *= 1.1
+    term_off, out_off, net = consistency(off)
+    assert term_off == pytest.approx(term + 0.1 / 2.1, abs=3e-3)
+    out_off.total.backward()
+    assert float(net.inv_depth.grad[0].abs().sum()) > 0
+    moved = T.clone()
+    moved[:, 0, 0, 3] += 0.3 * mean  # I1 30 cm further right than it is
+    assert consistency(true_inv, moved)[0] > term + 0.01
+    assert "consistency/s0" not in compute_losses(batch, _FixedDepth(true_inv), _FixedPoses(T), LossConfig()).terms
+    with pytest.raises(ValueError, match="consistency_weight"):
+        LossConfig(consistency_weight=-1.0)

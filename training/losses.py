@@ -72,6 +72,18 @@ def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
     return total / count.clamp_min(1.0)
 
 
+def depth_consistency_loss(projected: Tensor, sampled: Tensor, mask: Tensor) -> Tensor:
+    """Geometric consistency (B,): masked mean of ``|a - b| / (a + b)`` (Bian et al. 2019, SC-SfMLearner).
+
+    ``projected`` (B, 1, H, W): the reference's inverse depth moved into the source camera;
+    ``sampled``: the source's own inverse depth at the same pixels, in the same unit. Both
+    positive. 0 where they agree; a source predicted ``c`` times too near gives
+    ``|c - 1| / (c + 1)`` everywhere, so the term sees the frames' units, which the per-image
+    normalisation (eq. 7) hides from the appearance loss.
+    """
+    return masked_mean((projected - sampled).abs() / (projected + sampled).clamp_min(1e-12), mask)
+
+
 def ssim(x: Tensor, y: Tensor) -> Tensor:
     """Single-scale SSIM map (B, C, H, W) with a 3x3 uniform window (Godard et al.), reflect border."""
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")

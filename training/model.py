@@ -19,9 +19,18 @@ from torch import Tensor, nn
 
 from training.batch import TripletBatch
 from training.ddvo import DdvoTorchConfig, ddvo_track
-from training.geometry import intrinsics_pyramid, inverse_warp, pyramid, se3_exp, se3_inverse
+from training.geometry import (
+    intrinsics_pyramid,
+    inverse_warp,
+    project_with_inverse_depth,
+    pyramid,
+    sample_image,
+    se3_exp,
+    se3_inverse,
+)
 from training.losses import (
     NORMALIZATIONS,
+    depth_consistency_loss,
     normalize_inverse_depth,
     photometric_loss,
     scale_anchor_loss,
@@ -51,10 +60,13 @@ class LossConfig:
     edge_aware: bool = True  # exp(-|laplacian I|) weight of eq. 16 (the official code computes it, never applies it)
     normalize: bool = True  # inverse-depth normalisation eta of eq. 7 (off in the "baseline" configuration)
     normalization: str = "image"  # "image": per image and scale, mean 1 (paper eq. 7); "triplet": one scalar per triplet, mean 10 (official code)
+    consistency_weight: float = 0.0  # weight of the geometric consistency of the frames' raw inverse depths (not in the paper; 0 = off)
 
     def __post_init__(self) -> None:
         if self.normalization not in NORMALIZATIONS:
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
+        if self.consistency_weight < 0:
+            raise ValueError(f"consistency_weight must be >= 0, got {self.consistency_weight}")
         if not 1 <= self.num_scales <= 4:
             raise ValueError(f"num_scales must be 1..4 (the Depth-CNN has 4 outputs), got {self.num_scales}")
 
@@ -205,6 +217,26 @@ def _appearance_term(images: Tensor, inv_depth: Tensor, T_src_ref: Tensor, T_ref
     return per_pair.sum(0).mean()
 
 
+def _consistency_term(raw: Tensor, inv_depth: Tensor, T_src_ref: Tensor, K: Tensor) -> Tensor:
+    """Geometric consistency of the finest scale, summed over I1 and I3, mean over the batch.
+
+    I2's inverse depth (the one the pose was fitted to, so in the pose's unit) is moved into each
+    source camera and compared with the source's raw inverse depth, put in I2's unit by I2's own
+    factor (normalised / raw). The appearance loss sees every frame normalised and so cannot tell
+    whether the network gives neighbouring frames one unit; this term can: a source predicted at
+    another unit than I2 costs ``|c - 1| / (c + 1)`` at every pixel. Both sides keep their gradient.
+    """
+    B = raw.shape[0]
+    d_ref = inv_depth[:, REFERENCE]
+    unit = d_ref.flatten(1).mean(1) / raw[:, REFERENCE].flatten(1).mean(1)
+    u, v, inv_in_src, in_front = project_with_inverse_depth(
+        torch.cat([d_ref, d_ref]), torch.cat([T_src_ref[:, 0], T_src_ref[:, 1]]), K.repeat(2, 1, 1))
+    src = torch.cat([raw[:, s] for s in SOURCES]) * unit.repeat(2)[:, None, None, None]
+    sampled, inside = sample_image(src, u, v)
+    mask = inside * (in_front[:, None] & (sampled > 0)).to(src.dtype)
+    return depth_consistency_loss(inv_in_src[:, None], sampled, mask).reshape(2, B).sum(0).mean()
+
+
 def compute_losses(batch: TripletBatch, depth_net: nn.Module, strategy: PoseStrategy, cfg: LossConfig) -> LossOutput:
     """Training loss of a batch of triplets (paper eq. 15 summed over scales).
 
@@ -213,8 +245,9 @@ def compute_losses(batch: TripletBatch, depth_net: nn.Module, strategy: PoseStra
     from the normalised (when ``cfg.normalize``) finest inverse depth of I2. The networks see
     ``batch.network_images`` (augmented, when the trainer augments), the losses ``batch.images``.
 
-    ``total = sum_k appearance_k + smoothness_weight * sum_s smoothness_s`` ; terms are named
-    ``photometric/s{k}`` (k = 0 finest) and ``smoothness/s{s}``. ``scale_anchor`` (not in the
+    ``total = sum_k appearance_k + smoothness_weight * sum_s smoothness_s`` (+ ``consistency_weight``
+    times the geometric consistency, when on); terms are named ``photometric/s{k}`` (k = 0 finest),
+    ``smoothness/s{s}`` and ``consistency/s0``. ``scale_anchor`` (not in the
     paper, not in ``total``) is the trainer's regulariser of the raw scale, ``optim.scale_anchor_weight``.
     """
     images, K = batch.images, batch.K
@@ -244,6 +277,9 @@ def compute_losses(batch: TripletBatch, depth_net: nn.Module, strategy: PoseStra
         smooth_parts.append(term)
     smoothness = torch.stack(smooth_parts).sum() if smooth_parts else photometric.new_zeros(())
     total = photometric + cfg.smoothness_weight * smoothness
+    if cfg.consistency_weight > 0:
+        terms["consistency/s0"] = _consistency_term(raw[0], inv_depth[0], T_src_ref, K)
+        total = total + cfg.consistency_weight * terms["consistency/s0"]
     return LossOutput(
         total=total, photometric=photometric, smoothness=smoothness,
         mean_inv_depth=raw[0].detach().mean(), inv_depth_std=raw[0].detach().flatten(2).std(2).mean(),

@@ -291,3 +291,25 @@ def test_ddp_two_cpu_ranks_end_with_identical_weights(trained, workdir: Path) ->
     depth_net, _ = build_models(cfg)
     trained_state = torch.load(out / "checkpoints" / "step_00000004.pt", weights_only=True)["depth_net"]
     assert not all(torch.equal(v, trained_state[k]) for k, v in depth_net.state_dict().items())
+
+
+def test_init_checkpoint_may_be_an_exported_onnx_model(tmp_path: Path) -> None:
+    """``model.init_checkpoint=MODEL.onnx`` starts the Depth-CNN from the weights inside a
+    vo-export file (as vo-adapt does); a configuration that needs a Pose-CNN from it is refused,
+    since the file holds none."""
+    from export.onnx import LoadedDepthNet, export_depth_onnx
+    from training.nets import DepthNet
+    from vo.errors import ModelError
+
+    torch.manual_seed(3)
+    net = DepthNet(width=0.125).eval()
+    path = tmp_path / "start.onnx"
+    export_depth_onnx(LoadedDepthNet(net=net, width=0.125, input_size=(64, 208), config={}, git_revision="test",
+                                     step=0), path)
+    cfg = load_train_config(CONFIGS / "ddvo.yaml", _overrides(tmp_path, **{"model.init_checkpoint": path}))
+    depth_net, _ = build_models(cfg)
+    for key, value in net.state_dict().items():
+        assert torch.equal(depth_net.state_dict()[key], value), key
+    hybrid = load_train_config(CONFIGS / "hybrid.yaml", _overrides(tmp_path, **{"model.init_checkpoint": path}))
+    with pytest.raises(ModelError, match="no Pose-CNN"):
+        build_models(hybrid)

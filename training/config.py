@@ -74,7 +74,7 @@ class ModelConfig:
     pose_width: float = 1.0  # Pose-CNN channel multiplier
     pose: str = "posecnn"  # posecnn (Pose-CNN) | ddvo (DDVO from identity) | hybrid (Pose-CNN initialises DDVO)
     ddvo: DdvoTorchConfig = field(default_factory=DdvoTorchConfig)  # DDVO levels and iterations (ddvo, hybrid)
-    init_checkpoint: str = ""  # start from these weights (hybrid: a posecnn checkpoint); empty = from scratch
+    init_checkpoint: str = ""  # start from these weights: a vo-train checkpoint (hybrid: a posecnn one) or a vo-export .onnx (its Depth-CNN); empty = from scratch
     freeze_pose_net: bool = False  # keep the Pose-CNN fixed (hybrid: true, paper section 5.1)
 
 

@@ -139,7 +139,7 @@ def build_models(cfg: TrainConfig) -> tuple[DepthNet, PoseStrategy]:
     depth_net = DepthNet(width=m.width)
     pose_net = PoseNet(width=m.pose_width) if m.pose in ("posecnn", "hybrid") else None
     if m.init_checkpoint:
-        ckpt = load_checkpoint(m.init_checkpoint)
+        ckpt = _initial_weights(m.init_checkpoint)
         _load_weights(depth_net, ckpt["depth_net"], m.init_checkpoint, "depth_net")
         if pose_net is not None:
             if ckpt.get("pose_net") is None:
@@ -152,6 +152,17 @@ def build_models(cfg: TrainConfig) -> tuple[DepthNet, PoseStrategy]:
     if m.freeze_pose_net and pose_net is not None:
         pose_net.requires_grad_(False)
     return depth_net, strategy
+
+
+def _initial_weights(path: str) -> dict:
+    """``model.init_checkpoint``'s weights: a ``vo-train`` checkpoint, or the Depth-CNN inside an
+    ONNX file of ``vo-export`` (e.g. the shipped ``vo/models/depth.onnx``, rebuilt from its
+    initialisers and checked against onnxruntime; it holds no Pose-CNN)."""
+    if Path(path).suffix.lower() != ".onnx":
+        return load_checkpoint(path)
+    from export.onnx import load_depth_net_from_onnx
+
+    return {"depth_net": load_depth_net_from_onnx(path).net.state_dict(), "pose_net": None}
 
 
 def _load_weights(net: nn.Module, state: dict, path: str | os.PathLike, what: str) -> None:

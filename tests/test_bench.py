@@ -10,17 +10,13 @@ from pathlib import Path
 from types import ModuleType
 
 import pytest
-from conftest import shared_path
+from conftest import load_tool, shared_path
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _bench() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("bench", REPO / "tools" / "bench.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench"] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return load_tool("bench")
 
 
 def _has_pycolmap() -> bool:

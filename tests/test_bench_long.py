@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from tests.conftest import load_tool
 from vo.data.synth.writer import make_params, sequence_trajectory
 from vo.trajectory_io import write_kitti
 
@@ -18,11 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_long", REPO / "tools" / "bench_long.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_long"] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return load_tool("bench_long")
 
 
 def test_an_override_after_seq_is_refused_with_the_fix(capsys: pytest.CaptureFixture[str]) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -12,6 +11,7 @@ from types import ModuleType
 import numpy as np
 import pytest
 
+from tests.conftest import load_tool
 from vo.data.frame import Frame
 
 REPO = Path(__file__).resolve().parents[1]
@@ -19,12 +19,7 @@ K = np.array([[245.0, 0.0, 208.0], [0.0, 245.0, 64.0], [0.0, 0.0, 1.0]])
 
 
 def _tool() -> ModuleType:
-    sys.path.insert(0, str(REPO / "tools"))
-    spec = importlib.util.spec_from_file_location("bench_mapping", REPO / "tools" / "bench_mapping.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_mapping"] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_tool("bench_mapping")
 
 
 def _frame(index: int, depth: np.ndarray | None = None) -> Frame:

@@ -2,26 +2,22 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.conftest import load_tool
 from vo.data.frame import Frame
 from vo.depth.base import DepthMap
 from vo.geometry import se3_exp
 
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "unit_floor.py"
 FRAMES = 12
 
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("unit_floor", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_tool("unit_floor")
 
 
 class _UnitSource:

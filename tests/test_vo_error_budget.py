@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from tests.conftest import load_tool
 from vo.data.frame import Frame
 from vo.depth.base import DepthMap
-
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "vo_error_budget.py"
 
 
 class _Fixed:
@@ -26,10 +22,7 @@ class _Fixed:
 
 @pytest.fixture(scope="module")
 def budget():
-    spec = importlib.util.spec_from_file_location("vo_error_budget", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_tool("vo_error_budget")
 
 
 @pytest.fixture

@@ -60,7 +60,7 @@ def test_the_trajectory_follows_the_unit_and_nothing_else(tool) -> None:
     doubled = T.copy()
     doubled[:, :3, 3] *= 2.0  # the same path at twice the size: every step twice as long
     np.testing.assert_allclose(tool.with_step_lengths(T, doubled), doubled, atol=1e-9)
-    assert tool.smooth(np.arange(6.0), 1) is not None
+    np.testing.assert_array_equal(tool.smooth(np.arange(6.0), 1), np.arange(6.0))
     wobble = 0.1 * np.sin(np.arange(10) / 2.0)
     corr, ratio = tool.follows_unit(T, tool.unit_following_trajectory(T, wobble), wobble, block=2, min_length=0.5)
     assert corr == pytest.approx(1.0, abs=1e-6) and ratio == pytest.approx(1.0, rel=1e-6)

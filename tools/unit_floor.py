@@ -133,8 +133,8 @@ def sequence_units(seq: KittiOdometrySequence, source: OnnxDepthSource, every: i
 def _compare_run(runs: Path, name: str, truth: Trajectory, units: np.ndarray) -> dict[str, float]:
     """t_err (Sim(3)) of the run's trajectory of sequence ``name`` and of its step lengths alone,
     and how closely they follow the network's unit (:func:`follows_unit`)."""
-    found = sorted([runs / f"{name}.txt", *runs.glob(f"{name}*/{name}.txt")], key=lambda p: not p.is_file())
-    if not found or not found[0].is_file():
+    found = [p for p in (runs / f"{name}.txt", *sorted(runs.glob(f"{name}*/{name}.txt"))) if p.is_file()]
+    if not found:
         raise DataError(f"{runs}: no {name}.txt (nor {name}*/{name}.txt) to compare")
     estimate = read_kitti(found[0]).T_world_cam
     n = min(len(estimate), len(truth.T_world_cam))

@@ -105,7 +105,7 @@ def project_inverse_depth(inv_depth: Tensor, T_src_ref: Tensor, K: Tensor,
         ``u`` (B, H, W) and ``v`` (B, H, W) source pixel coordinates, and ``in_front`` (B, H, W)
         bool (the point lies in front of the source camera).
     """
-    u, v, _, in_front = project_with_inverse_depth(inv_depth, T_src_ref, K, min_z)
+    u, v, _, in_front = _project(inv_depth, T_src_ref, K, min_z)
     return u, v, in_front
 
 
@@ -117,18 +117,23 @@ def project_with_inverse_depth(inv_depth: Tensor, T_src_ref: Tensor, K: Tensor,
     The geometric consistency term compares it with the source's own predicted inverse depth
     at ``(u, v)``.
     """
+    u, v, z, in_front = _project(inv_depth, T_src_ref, K, min_z)
+    inv_src = torch.where(in_front, inv_depth.reshape(z.shape) / z, torch.ones_like(z))
+    return u, v, inv_src, in_front
+
+
+def _project(inv_depth: Tensor, T_src_ref: Tensor, K: Tensor, min_z: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``u``, ``v``, ``z`` of ``R x~ + d t`` (1 where not in front) and ``in_front``, all (B, H, W)."""
     B, _, H, W = inv_depth.shape
     rays = normalized_pixel_rays(K, H, W)
     R, t = T_src_ref[:, :3, :3], T_src_ref[:, :3, 3:]
-    d = inv_depth.reshape(B, 1, H * W)
-    p = R @ rays + d * t
+    p = R @ rays + inv_depth.reshape(B, 1, H * W) * t
     z = p[:, 2]
     in_front = z > min_z
     z_safe = torch.where(in_front, z, torch.ones_like(z))
     u = K[:, 0, 0, None] * p[:, 0] / z_safe + K[:, 0, 2, None]
     v = K[:, 1, 1, None] * p[:, 1] / z_safe + K[:, 1, 2, None]
-    inv_src = torch.where(in_front, d[:, 0] / z_safe, torch.ones_like(z))
-    return u.reshape(B, H, W), v.reshape(B, H, W), inv_src.reshape(B, H, W), in_front.reshape(B, H, W)
+    return u.reshape(B, H, W), v.reshape(B, H, W), z_safe.reshape(B, H, W), in_front.reshape(B, H, W)
 
 
 def sample_image(image: Tensor, u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
